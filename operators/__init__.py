@@ -1,0 +1,1 @@
+"""Operators: one per module, each a thin adapter around pure functions."""

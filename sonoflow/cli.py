@@ -1,0 +1,361 @@
+"""The ``sonoflow`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sonoflow.errors import SonoflowError
+
+EXIT_BAD_INPUT = 2
+
+
+def _flow_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("flow", help="flow YAML file")
+    p.add_argument("--seed", type=int, help="override the flow seed")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="OP.KEY=VALUE",
+                   help="override one operator config value (repeatable)")
+
+
+def _load(args: argparse.Namespace) -> Any:
+    from sonoflow.flow import load_flow
+
+    return load_flow(args.flow, seed=args.seed, overrides=args.overrides)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from sonoflow.launcher import Launcher
+
+    flow = _load(args)
+    record = args.record or (flow.record.path if flow.record and not args.no_record else None)
+    seed_args = ["--seed", str(flow.seed)] + [a for o in args.overrides for a in ("--set", o)]
+    launcher = Launcher(
+        flow, flow_path=args.flow, seed_args=seed_args, record_path=record,
+        duration_s=args.duration if args.duration is not None else flow.duration_s,
+        connect=args.connect, grace_s=args.grace,
+    )
+    code = launcher.run()
+    if record and Path(record).exists():
+        launcher.console.line(f"recording: {record}")
+    return code
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    flow = _load(args)
+    edges = sum(len(op.inputs) for op in flow.operators.values())
+    print(f"{args.flow}: ok: flow {flow.name!r}, {len(flow.operators)} operators, {edges} inputs, seed {flow.seed}")
+    return 0
+
+
+def cmd_graph(args: argparse.Namespace) -> int:
+    from sonoflow.flow import to_mermaid
+
+    print(to_mermaid(_load(args)))
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from sonoflow.mcapio import format_info, summarize
+
+    print(format_info(summarize(args.recording)))
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from sonoflow.mcapio import read_recording, recover
+
+    src = Path(args.recording)
+    dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
+    note = read_recording(src).note
+    kept = recover(src, dst)
+    print(f"{src}: {note}")
+    print(f"wrote {dst}: kept {kept} messages")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from sonoflow.replay import format_comparisons, replay
+
+    flow = _load(args)
+    through = [t for t in args.through.split(",") if t]
+    t0 = time.perf_counter()
+    result = replay(args.recording, flow, through, out_path=args.out, compare=args.compare)
+    wall_s = time.perf_counter() - t0
+    if not result.recording.complete:
+        print(f"{args.recording}: {result.recording.note}", file=sys.stderr)
+    produced = sum(len(v) for v in result.outputs.values())
+    speed = result.duration_ns / 1e9 / wall_s if wall_s > 0 else float("inf")
+    print(f"replayed {result.messages_in} messages through {', '.join(through)} in {wall_s:.2f} s "
+          f"({speed:.1f}x real time): {produced} outputs")
+    if args.out:
+        print(f"wrote {args.out}")
+    if args.compare:
+        print(format_comparisons(result))
+        return 0 if result.identical else 1
+    return 0
+
+
+def _session_for(key: str, connect: str | None) -> Any:
+    from sonoflow.launcher import runtime_file
+    from sonoflow.transport import open_client
+
+    if connect is None:
+        namespace = key.split("/", 1)[0]
+        marker = runtime_file(namespace)
+        if not marker.exists():
+            raise SonoflowError(
+                f"no running flow with namespace {namespace!r} found ({marker}); start one or pass --connect"
+            )
+        connect = json.loads(marker.read_text())["endpoint"]
+    return open_client(connect)
+
+
+def _describe(msg: Any, depth: int = 0) -> Any:
+    if isinstance(msg, np.ndarray):
+        head = ", ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in msg.ravel()[:6].tolist())
+        return f"<{msg.dtype} {msg.shape}: [{head}{', ...' if msg.size > 6 else ''}]>"
+    fields = getattr(msg, "__dataclass_fields__", None)
+    if fields is None or depth > 6:
+        return msg
+    return {name: _describe(getattr(msg, name), depth + 1) for name in fields if name != "__msgtype__"}
+
+
+def _until_interrupted(done: threading.Event, seconds: float | None) -> None:
+    previous = signal.signal(signal.SIGINT, lambda *_: done.set())
+    try:
+        done.wait(seconds)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def cmd_echo(args: argparse.Namespace) -> int:
+    from sonoflow.messages import decode
+    from sonoflow.transport import msgtype_from_encoding, unpack_attachment
+
+    session = _session_for(args.key, args.connect)
+    done = threading.Event()
+    count = [0]
+
+    def on_sample(sample: Any) -> None:
+        att = unpack_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        if att is not None and att.end_of_stream:
+            print(f"--- {sample.key_expr}: end of stream after {att.sequence} messages", flush=True)
+            return
+        msgtype = msgtype_from_encoding(sample.encoding)
+        payload = sample.payload.to_bytes()
+        body: Any
+        try:
+            body = _describe(decode(payload, msgtype)) if msgtype else f"<{len(payload)} bytes, {sample.encoding}>"
+        except SonoflowError as exc:
+            body = f"<undecodable: {exc}>"
+        seq = f" seq {att.sequence}" if att else ""
+        print(f"--- {sample.key_expr} ({msgtype}){seq}\n{body}", flush=True)
+        count[0] += 1
+        if args.count and count[0] >= args.count:
+            done.set()
+
+    sub = session.declare_subscriber(args.key, on_sample)
+    _until_interrupted(done, args.timeout)
+    sub.undeclare()
+    session.close()
+    return 0 if count[0] or not args.count else 1
+
+
+def cmd_hz(args: argparse.Namespace) -> int:
+    from sonoflow.transport import GapCounter, unpack_attachment
+
+    session = _session_for(args.key, args.connect)
+    arrivals: dict[str, list[int]] = {}
+    gaps = GapCounter()
+    lock = threading.Lock()
+
+    def on_sample(sample: Any) -> None:
+        now = time.monotonic_ns()
+        att = unpack_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        with lock:
+            if att is not None:
+                gaps.observe(str(sample.key_expr), att)
+                if att.end_of_stream:
+                    return
+            arrivals.setdefault(str(sample.key_expr), []).append(now)
+
+    sub = session.declare_subscriber(args.key, on_sample)
+    done = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: done.set())
+    t_end = time.monotonic() + args.duration if args.duration else None
+    try:
+        while not done.wait(args.window):
+            with lock:
+                for key, times in sorted(arrivals.items()):
+                    recent = np.array(times[-1000:], dtype=np.int64)
+                    if len(recent) < 2:
+                        continue
+                    dt_ms = np.diff(recent) / 1e6
+                    print(f"{key}: {1000 / dt_ms.mean():8.2f} Hz  min {dt_ms.min():.2f} ms  max {dt_ms.max():.2f} ms"
+                          f"  std {dt_ms.std():.2f} ms  n={len(times)}  missed={gaps.missed.get(key, 0)}", flush=True)
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        sub.undeclare()
+        session.close()
+    return 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from sonoflow.mcapio import read_recording
+    from sonoflow.transport import SequencedPublisher, open_client
+
+    rec = read_recording(args.recording)
+    if not rec.complete:
+        print(f"{args.recording}: {rec.note}", file=sys.stderr)
+    if args.connect is None:
+        raise SonoflowError("play needs --connect ENDPOINT (a router to publish to)")
+    session = open_client(args.connect)
+    pubs = {key: SequencedPublisher(session, key, msgtype) for key, msgtype in rec.channels.items()}
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    sent = 0
+    try:
+        t0_wall: float | None = None
+        t0_log = 0
+        for m in rec.messages():
+            if stop.is_set():
+                break
+            if t0_wall is None:
+                t0_wall, t0_log = time.monotonic(), m.log_time_ns
+            due = t0_wall + (m.log_time_ns - t0_log) / 1e9 / args.rate
+            delay = due - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            pubs[m.key].put(m.payload)
+            sent += 1
+        for pub in pubs.values():
+            pub.end()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        session.close()
+    print(f"played {sent} messages from {args.recording}")
+    return 0
+
+
+def cmd_compose(args: argparse.Namespace) -> int:
+    from sonoflow.compose import compose_yaml
+
+    text = compose_yaml(_load(args), args.flow)
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def cmd_simulate_frame(args: argparse.Namespace) -> int:
+    from simrig.render_cli import render_to_png
+
+    render_to_png(args.seed, args.position_mm, args.orientation, args.force_n, Path(args.out),
+                  Path(args.mask_out) if args.mask_out else None)
+    print(f"wrote {args.out}" + (f" and {args.mask_out}" if args.mask_out else ""))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sonoflow", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="start a flow")
+    _flow_args(p)
+    p.add_argument("--record", metavar="PATH", help="record every key to this MCAP file")
+    p.add_argument("--no-record", action="store_true", help="ignore the flow's record section")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--connect", metavar="ENDPOINT", help="join this Zenoh router instead of embedding one")
+    p.add_argument("--grace", type=float, default=5.0, metavar="S", help="grace period of each stop step")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("check", help="validate a flow without running it")
+    _flow_args(p)
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("graph", help="print a flow as a Mermaid graph")
+    _flow_args(p)
+    p.set_defaults(func=cmd_graph)
+
+    p = sub.add_parser("info", help="summarise a recording")
+    p.add_argument("recording")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("recover", help="rewrite a killed recording into a complete, indexed one")
+    p.add_argument("recording")
+    p.add_argument("--out", metavar="PATH")
+    p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser("replay", help="run operators on a recording's inputs, lock-step")
+    p.add_argument("recording")
+    p.add_argument("--flow", required=True)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="OP.KEY=VALUE")
+    p.add_argument("--through", required=True, metavar="OP[,OP...]")
+    p.add_argument("--out", metavar="NEW.mcap")
+    p.add_argument("--compare", action="store_true", help="exit 1 unless outputs equal the recorded ones")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("play", help="publish a recording onto Zenoh with its recorded timing")
+    p.add_argument("recording")
+    p.add_argument("--rate", type=float, default=1.0)
+    p.add_argument("--connect", metavar="ENDPOINT")
+    p.set_defaults(func=cmd_play)
+
+    for name, func, text in (("echo", cmd_echo, "print messages on a key"),
+                             ("hz", cmd_hz, "measure the rate of a key")):
+        p = sub.add_parser(name, help=text)
+        p.add_argument("key", help="key expression, e.g. demo/source/signal")
+        p.add_argument("--connect", metavar="ENDPOINT")
+        if name == "echo":
+            p.add_argument("--count", type=int, default=0, help="exit after N messages")
+            p.add_argument("--timeout", type=float, help="exit after S seconds")
+        else:
+            p.add_argument("--window", type=float, default=1.0)
+            p.add_argument("--duration", type=float)
+        p.set_defaults(func=func)
+
+    p = sub.add_parser("compose", help="write a compose file for the flow")
+    _flow_args(p)
+    p.add_argument("--out", metavar="PATH")
+    p.set_defaults(func=cmd_compose)
+
+    p = sub.add_parser("simulate", help="simulated rig utilities")
+    simsub = p.add_subparsers(dest="what", required=True)
+    f = simsub.add_parser("frame", help="render one emulated ultrasound frame")
+    f.add_argument("--seed", type=int, required=True)
+    f.add_argument("--position-mm", type=float, required=True)
+    f.add_argument("--orientation", choices=["transverse", "sagittal"], default="transverse")
+    f.add_argument("--force-n", type=float, default=10.0)
+    f.add_argument("--out", required=True)
+    f.add_argument("--mask-out")
+    f.set_defaults(func=cmd_simulate_frame)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = args.func(args)
+        return code
+    except SonoflowError as exc:
+        print(f"sonoflow {args.command}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

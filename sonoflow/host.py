@@ -1,0 +1,170 @@
+"""The transport-free engine around one operator: stamp-ordered merge, lifecycle, output checks.
+
+The node process (live), the test harness and replay all drive an operator through this one class,
+which is why a replay reproduces a live run: only the source of the messages differs.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
+
+from pydantic import BaseModel
+
+from sonoflow.errors import OperatorError
+from sonoflow.messages import msgtype_of, stamp_ns_of
+from sonoflow.operator import Context, Emitted, Operator, derive_rng
+
+Output = tuple[str, Any]
+
+
+class StampMerge:
+    """Releases messages of several inputs in (stamp, port order), whatever order they arrive in.
+
+    A message is released once every other live input has either a queued message or has already
+    shown a stamp at least as late (its watermark), assuming stamps rise on each input. An input
+    that has ended no longer holds the others back. Unordered inputs (feedback loops, where waiting
+    would deadlock) bypass the merge and are released on arrival.
+    """
+
+    def __init__(self, ports: Sequence[str], *, unordered: Sequence[str] = ()) -> None:
+        self._rank = {port: i for i, port in enumerate(ports)}
+        self._unordered = set(unordered)
+        ordered = [p for p in ports if p not in self._unordered]
+        self._queues: dict[str, deque[tuple[int, Any]]] = {p: deque() for p in ordered}
+        self._watermark_ns: dict[str, int] = {p: -1 for p in ordered}
+        self._ended: set[str] = set()
+        self._bypass: deque[tuple[str, Any]] = deque()
+
+    def push(self, port: str, stamp_ns: int | None, item: Any) -> None:
+        if port in self._ended:
+            raise OperatorError(f"input {port!r} received a message after it ended")
+        if port in self._unordered or stamp_ns is None:
+            self._bypass.append((port, item))
+            return
+        self._queues[port].append((stamp_ns, item))
+        if stamp_ns > self._watermark_ns[port]:
+            self._watermark_ns[port] = stamp_ns
+
+    def end(self, port: str) -> None:
+        self._ended.add(port)
+
+    @property
+    def all_ended(self) -> bool:
+        return self._ended >= set(self._rank)
+
+    def pending(self) -> int:
+        return len(self._bypass) + sum(len(q) for q in self._queues.values())
+
+    def pop_ready(self) -> Iterator[tuple[str, Any]]:
+        while True:
+            while self._bypass:
+                yield self._bypass.popleft()
+            heads = [(q[0][0], self._rank[p], p) for p, q in self._queues.items() if q]
+            if not heads:
+                return
+            stamp_ns, _, port = min(heads)
+            for other, queue in self._queues.items():
+                if other == port or queue or other in self._ended:
+                    continue
+                if self._watermark_ns[other] < stamp_ns:
+                    return
+            yield port, self._queues[port].popleft()[1]
+
+
+class OperatorHost:
+    """Owns one operator instance and its context; feeds it, collects and checks its outputs."""
+
+    def __init__(
+        self,
+        cls: type[Operator],
+        *,
+        operator_id: str,
+        config: BaseModel | Mapping[str, Any] | None = None,
+        seed: int = 0,
+        wired_inputs: Sequence[str] | None = None,
+        unordered_inputs: Sequence[str] = (),
+        log: logging.Logger | None = None,
+    ) -> None:
+        if config is None or isinstance(config, Mapping):
+            config = cls.Config.model_validate(dict(config or {}))
+        self.cls = cls
+        self.operator_id = operator_id
+        self.ctx = Context(
+            operator_id=operator_id,
+            config=config,
+            seed=seed,
+            rng=derive_rng(seed, operator_id),
+            log=log or logging.getLogger(f"sonoflow.op.{operator_id}"),
+        )
+        ports = list(cls.inputs) if wired_inputs is None else list(wired_inputs)
+        unknown = [p for p in ports if p not in cls.inputs]
+        if unknown:
+            raise OperatorError(f"operator {operator_id!r} has no input port(s) {unknown}")
+        self.wired_inputs = ports
+        self._merge = StampMerge(ports, unordered=unordered_inputs)
+        self.operator = cls()
+        self._stopped = False
+        self.received = 0
+        self.emitted = 0
+
+    def setup(self) -> None:
+        self.operator.setup(self.ctx)
+
+    @property
+    def finished(self) -> bool:
+        """True once the operator said so, or every wired input ended (a source must say so)."""
+        return self.ctx.finished or (bool(self.wired_inputs) and self._merge.all_ended)
+
+    def push(self, port: str, msg: Any) -> list[Output]:
+        """Queue one message and run the operator on everything the merge now releases."""
+        if self.ctx.finished:
+            return []
+        self.received += 1
+        self._merge.push(port, stamp_ns_of(msg), msg)
+        return self._drain()
+
+    def end_input(self, port: str) -> list[Output]:
+        self._merge.end(port)
+        return self._drain()
+
+    def stop(self) -> list[Output]:
+        """Call on_stop once (idempotent)."""
+        if self._stopped:
+            return []
+        self._stopped = True
+        return self._collect(self.operator.on_stop(self.ctx))
+
+    def _drain(self) -> list[Output]:
+        out: list[Output] = []
+        for port, msg in self._merge.pop_ready():
+            if self.ctx.finished:
+                break
+            out.extend(self._collect(self.operator.on_input(port, msg, self.ctx)))
+        return out
+
+    def _collect(self, emitted: Emitted) -> list[Output]:
+        if emitted is None:
+            return []
+        out = list(emitted)
+        for item in out:
+            if not (isinstance(item, tuple) and len(item) == 2):
+                raise OperatorError(
+                    f"operator {self.operator_id!r} must emit (port, message) pairs, got {item!r:.80}"
+                )
+            port, msg = item
+            declared = self.cls.outputs.get(port)
+            if declared is None:
+                raise OperatorError(
+                    f"operator {self.operator_id!r} emitted on unknown output port {port!r} "
+                    f"(declares {sorted(self.cls.outputs)})"
+                )
+            if not isinstance(msg, declared):
+                raise OperatorError(
+                    f"operator {self.operator_id!r} emitted {type(msg).__name__} on {port!r}, "
+                    f"which is declared as {msgtype_of(declared)}"
+                )
+        self.emitted += len(out)
+        return out

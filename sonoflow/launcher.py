@@ -1,0 +1,442 @@
+"""Launcher and supervisor: one process per operator, restart policies, graceful stop, status.
+
+The launcher hosts the embedded Zenoh router (or joins one with ``--connect``), starts the recorder
+first and every operator in its own process group, releases them together once each has declared
+its liveliness token, and ends the flow when every operator has ended (sources finish, end-of-stream
+markers drain the rest) or when asked to stop: sources first, then everyone, then SIGTERM, SIGKILL.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import zenoh
+
+from sonoflow.flow import Flow, OperatorSpec
+from sonoflow.node import TRACEBACK_BEGIN, TRACEBACK_END
+from sonoflow.transport import (
+    RECORDER_ID,
+    alive_key,
+    control_key,
+    free_loopback_endpoint,
+    open_client,
+    open_router,
+    status_key,
+)
+
+
+def runtime_file(namespace: str) -> Path:
+    """Where a running flow leaves its router endpoint for ``sonoflow echo``/``hz``."""
+    return Path(tempfile.gettempdir()) / f"sonoflow-{os.getuid()}" / f"{namespace}.json"
+
+
+@dataclass
+class Child:
+    id: str
+    argv: list[str]
+    spec: OperatorSpec | None
+    proc: subprocess.Popen[bytes] | None = None
+    instance: int = 0
+    restarts: int = 0
+    restart_at: float | None = None
+    exit_code: int | None = None
+    state: str = "starting"
+    outcome: str = ""
+    started_at: float = 0.0
+    reader: threading.Thread | None = None
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+
+@dataclass
+class StatusBoard:
+    """Latest status per operator from their status keys, plus rates computed here."""
+
+    latest: dict[str, dict[str, Any]] = field(default_factory=dict)
+    rate_hz: dict[str, float] = field(default_factory=dict)
+    _prev: dict[str, tuple[float, int]] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            status = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        now = time.monotonic()
+        op = str(status.get("id"))
+        with self.lock:
+            self.latest[op] = status
+            prev = self._prev.get(op)
+            count = int(status.get("out", 0))
+            if prev is not None and now - prev[0] >= 0.4:
+                self.rate_hz[op] = max(0.0, (count - prev[1]) / (now - prev[0]))
+                self._prev[op] = (now, count)
+            elif prev is None:
+                self._prev[op] = (now, count)
+
+
+class Console:
+    """Serialises log lines and the live status block; redraws the block in place on a terminal."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.lock = threading.Lock()
+        self._block_lines = 0
+        self._last_plain = 0.0
+
+    def line(self, text: str) -> None:
+        with self.lock:
+            self._erase()
+            self.stream.write(text + "\n")
+            self.stream.flush()
+
+    def status(self, lines: Sequence[str], *, force: bool = False) -> None:
+        with self.lock:
+            if self.tty:
+                self._erase()
+                self.stream.write("\n".join(lines) + "\n")
+                self._block_lines = len(lines)
+            elif force or time.monotonic() - self._last_plain >= 5.0:
+                self._last_plain = time.monotonic()
+                self.stream.write("\n".join(lines) + "\n")
+            self.stream.flush()
+
+    def _erase(self) -> None:
+        if self.tty and self._block_lines:
+            self.stream.write(f"\x1b[{self._block_lines}F\x1b[J")
+            self._block_lines = 0
+
+
+class Launcher:
+    def __init__(
+        self,
+        flow: Flow,
+        *,
+        flow_path: str,
+        seed_args: Sequence[str] = (),
+        record_path: str | None = None,
+        duration_s: float | None = None,
+        connect: str | None = None,
+        grace_s: float = 5.0,
+        console: Console | None = None,
+    ) -> None:
+        self.flow = flow
+        self.flow_path = flow_path
+        self.common_args = list(seed_args)
+        self.record_path = record_path
+        self.duration_s = duration_s
+        self.connect = connect
+        self.grace_s = grace_s
+        self.console = console or Console(sys.stderr)
+        self.board = StatusBoard()
+        self.alive: set[str] = set()
+        self.alive_lock = threading.Lock()
+        self.children: dict[str, Child] = {}
+        self.recorder: Child | None = None
+        self.seen_tracebacks: set[str] = set()
+        self.interrupts = 0
+        self.stop_reason = ""
+        self.failed = False
+
+    # -- processes --------------------------------------------------------------------------------
+    def _spawn(self, child: Child) -> None:
+        argv = list(child.argv)
+        if child.instance:
+            argv += ["--instance", str(child.instance), "--no-wait"]
+        child.proc = subprocess.Popen(
+            argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        child.exit_code = None
+        child.state = "starting"
+        child.started_at = time.monotonic()
+        child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
+        child.reader.start()
+
+    def _pump(self, child: Child, proc: subprocess.Popen[bytes]) -> None:
+        """Prefix each output line with the operator id; show a traceback once per distinct error."""
+        assert proc.stdout is not None
+        block: list[str] | None = None
+        for raw in proc.stdout:
+            text = raw.decode(errors="replace").rstrip("\n")
+            if text.startswith(TRACEBACK_BEGIN):
+                block = [text]
+                continue
+            if block is not None:
+                if text != TRACEBACK_END:
+                    block.append(text)
+                    continue
+                digest = hashlib.sha256("\n".join(block[1:]).encode()).hexdigest()
+                if digest in self.seen_tracebacks:
+                    last = next((b for b in reversed(block) if b.strip()), "")
+                    self.console.line(f"[{child.id}] failed again with the same error: {last.strip()}")
+                else:
+                    self.seen_tracebacks.add(digest)
+                    self.console.line("\n".join(f"[{child.id}] {b}" for b in block))
+                block = None
+                continue
+            self.console.line(f"[{child.id}] {text}")
+
+    def _base_argv(self, module: str) -> list[str]:
+        return [sys.executable, "-m", module, self.flow_path, "--connect", self.endpoint,
+                "--parent-pid", str(os.getpid()), *self.common_args]
+
+    # -- main -------------------------------------------------------------------------------------
+    def run(self) -> int:
+        self.endpoint = self.connect or free_loopback_endpoint()
+        session = open_client(self.endpoint) if self.connect else open_router(self.endpoint)
+        ns = self.flow.namespace
+        marker = runtime_file(ns)
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps({"endpoint": self.endpoint, "pid": os.getpid(), "flow": self.flow.name}))
+        subs = [
+            session.liveliness().declare_subscriber(alive_key(ns), self._on_alive, history=True),
+            session.declare_subscriber(status_key(ns), self.board.on_status),
+        ]
+        previous = signal.signal(signal.SIGINT, self._on_sigint)
+        try:
+            return self._supervise(session)
+        finally:
+            signal.signal(signal.SIGINT, previous)
+            self._kill_all()
+            for sub in subs:
+                sub.undeclare()
+            session.close()
+            marker.unlink(missing_ok=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        op = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(op)
+            else:
+                self.alive.discard(op)
+
+    def _on_sigint(self, *_: Any) -> None:
+        self.interrupts += 1
+
+    def _supervise(self, session: zenoh.Session) -> int:
+        ns = self.flow.namespace
+        if self.record_path:
+            self.recorder = Child(
+                id=RECORDER_ID, spec=None,
+                argv=[*self._base_argv("sonoflow.recorder"), "--out", self.record_path],
+            )
+            self._spawn(self.recorder)
+            if not self._wait_ready([self.recorder], 30.0):
+                self.console.line(f"recorder did not start: {self.recorder.outcome}")
+                return 1
+        for spec in self.flow.operators.values():
+            child = Child(id=spec.id, spec=spec, argv=[*self._base_argv("sonoflow.node"), "--operator", spec.id])
+            self.children[spec.id] = child
+            self._spawn(child)
+        if not self._wait_ready(list(self.children.values()), None):
+            self.failed = True
+            self._stop_everything()
+            return 1
+        session.put(control_key(ns, "start"), b"start")
+        t_start = time.monotonic()
+        stop_phase = 0
+        stop_since = 0.0
+        while True:
+            now = time.monotonic()
+            self._reap(now)
+            if not any(c.running or c.restart_at is not None for c in self.children.values()):
+                break
+            wants_stop = (
+                self.interrupts > 0
+                or self.failed
+                or (self.duration_s is not None and now - t_start >= self.duration_s)
+            )
+            if wants_stop and stop_phase == 0:
+                self.stop_reason = (
+                    "interrupted" if self.interrupts else "operator failed" if self.failed else "duration reached"
+                )
+                self.console.line(f"stopping flow: {self.stop_reason}")
+                stop_phase, stop_since = 1, now
+                for c in self.children.values():
+                    c.restart_at = None
+                    if self._is_source(c) and c.running:
+                        session.put(control_key(ns, c.id), b"stop")
+            elif stop_phase == 1 and (now - stop_since > self.grace_s or self.interrupts > 1):
+                stop_phase, stop_since = 2, now
+                for c in self.children.values():
+                    if c.running:
+                        session.put(control_key(ns, c.id), b"stop")
+            elif stop_phase == 2 and (now - stop_since > self.grace_s or self.interrupts > 1):
+                stop_phase, stop_since = 3, now
+                self._signal_all(signal.SIGTERM)
+            elif stop_phase == 3 and now - stop_since > self.grace_s:
+                stop_phase = 4
+                self._signal_all(signal.SIGKILL)
+            self._show_status()
+            time.sleep(0.05)
+        self._stop_recorder(session)
+        self._show_status(force=True)
+        ok = all(c.outcome == "done" for c in self.children.values())
+        return 0 if ok and not self.failed else 1
+
+    def _is_source(self, child: Child) -> bool:
+        assert child.spec is not None
+        return all(i.kind == "timer" for i in child.spec.inputs.values())
+
+    def _wait_ready(self, children: list[Child], timeout_s: float | None) -> bool:
+        """Wait for each child's liveliness token within its start deadline; a child that exits fails."""
+        while True:
+            now = time.monotonic()
+            pending = False
+            for c in children:
+                with self.alive_lock:
+                    alive = c.id in self.alive
+                if alive:
+                    c.state = "ready"
+                    continue
+                if not c.running:
+                    c.exit_code = c.proc.wait() if c.proc else None
+                    c.outcome = f"failed to start (exit code {c.exit_code})"
+                    c.state = "failed"
+                    self._join_reader(c)
+                    self.console.line(f"[{c.id}] {c.outcome}")
+                    return False
+                deadline = timeout_s if timeout_s is not None else (c.spec.start_timeout_s if c.spec else 30.0)
+                if now - c.started_at > deadline:
+                    c.outcome = f"did not become ready within its start deadline of {deadline:.0f} s"
+                    c.state = "failed"
+                    self.console.line(f"[{c.id}] {c.outcome}")
+                    return False
+                pending = True
+            if not pending:
+                return True
+            if self.interrupts:
+                return False
+            time.sleep(0.02)
+
+    def _reap(self, now: float) -> None:
+        for c in self.children.values():
+            if c.restart_at is not None and now >= c.restart_at:
+                c.restart_at = None
+                c.restarts += 1
+                c.instance += 1
+                limit = c.spec.restart.max_restarts if c.spec else 0
+                self.console.line(f"[{c.id}] restarting (restart {c.restarts} of {limit})")
+                self._spawn(c)
+                continue
+            if c.proc is None or c.exit_code is not None or c.proc.poll() is None:
+                continue
+            c.exit_code = c.proc.returncode
+            self._join_reader(c)
+            policy = c.spec.restart if c.spec else None
+            stopping = bool(self.stop_reason)
+            if c.exit_code == 0:
+                c.state = c.outcome = "done"
+                if policy and policy.policy == "always" and not stopping and c.restarts < policy.max_restarts:
+                    c.restart_at = now + policy.backoff_s * (2 ** c.restarts)
+                continue
+            c.state = "failed"
+            c.outcome = f"failed (exit code {c.exit_code})"
+            if (
+                policy
+                and policy.policy in ("on-failure", "always")
+                and c.restarts < policy.max_restarts
+                and not stopping
+            ):
+                c.restart_at = now + policy.backoff_s * (2 ** c.restarts)
+                self.console.line(f"[{c.id}] {c.outcome}; restart in {c.restart_at - now:.1f} s")
+            else:
+                if not stopping:
+                    self.console.line(f"[{c.id}] {c.outcome}; restart policy exhausted, stopping the flow")
+                self.failed = True
+
+    def _join_reader(self, child: Child) -> None:
+        if child.reader is not None:
+            child.reader.join(timeout=2.0)
+
+    def _signal_all(self, signum: int) -> None:
+        for c in self.children.values():
+            if c.running and c.proc is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.proc.pid, signum)
+
+    def _stop_everything(self) -> None:
+        self._signal_all(signal.SIGTERM)
+        deadline = time.monotonic() + self.grace_s
+        while time.monotonic() < deadline and any(c.running for c in self.children.values()):
+            time.sleep(0.05)
+        self._signal_all(signal.SIGKILL)
+        if self.recorder and self.recorder.running and self.recorder.proc:
+            os.killpg(self.recorder.proc.pid, signal.SIGTERM)
+            self.recorder.proc.wait(timeout=10)
+
+    def _stop_recorder(self, session: zenoh.Session) -> None:
+        rec = self.recorder
+        if rec is None or rec.proc is None:
+            return
+        session.put(control_key(self.flow.namespace, RECORDER_ID), b"stop")
+        try:
+            rec.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(rec.proc.pid, signal.SIGTERM)
+            try:
+                rec.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(rec.proc.pid, signal.SIGKILL)
+                rec.proc.wait()
+        self._join_reader(rec)
+        if rec.proc.returncode != 0:
+            self.console.line(f"[{RECORDER_ID}] failed (exit code {rec.proc.returncode})")
+            self.failed = True
+
+    def _kill_all(self) -> None:
+        """Last resort on the way out: no process group of ours survives the launcher."""
+        for c in [*self.children.values(), *([self.recorder] if self.recorder else [])]:
+            if c.proc is not None and c.proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                c.proc.wait()
+
+    # -- status -----------------------------------------------------------------------------------
+    def status_lines(self) -> list[str]:
+        lines = []
+        with self.board.lock:
+            latest = dict(self.board.latest)
+            rates = dict(self.board.rate_hz)
+        for c in [*self.children.values(), *([self.recorder] if self.recorder else [])]:
+            st = latest.get(c.id, {})
+            state = c.outcome or (st.get("state") if c.running else c.state) or c.state
+            extra = []
+            if st.get("missed"):
+                extra.append(f"missed {st['missed']}")
+            if st.get("dropped"):
+                extra.append(f"dropped {st['dropped']}")
+            if st.get("undecodable"):
+                extra.append(f"undecodable {sum(st['undecodable'].values())}")
+            if c.restarts:
+                extra.append(f"restarts {c.restarts}")
+            lines.append(
+                f"  {c.id:<14} {state:<24} in {st.get('in', 0):>8}  out {st.get('out', 0):>8}"
+                f"  {rates.get(c.id, 0.0):>8.1f} msg/s  {'  '.join(extra)}".rstrip()
+            )
+        return lines
+
+    def _show_status(self, *, force: bool = False) -> None:
+        self.console.status(self.status_lines(), force=force)

@@ -1,0 +1,158 @@
+"""Message types: ROS 2 definitions plus ours, CDR-encoded through rosbags' typestore.
+
+ROS 2 types make recordings open in Foxglove and ``ros2 bag`` and let a ROS 2 driver bridged with
+zenoh-bridge-ros2dds speak the same bytes. Our own ``.msg`` files live in ``sonoflow/msg``.
+"""
+
+from __future__ import annotations
+
+import struct
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
+
+from sonoflow.errors import MessageError
+
+MSG_DIR = Path(__file__).parent / "msg"
+HEADER_TYPE = "std_msgs/msg/Header"
+
+
+def _build_typestore() -> Typestore:
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    for path in sorted(MSG_DIR.glob("*/msg/*.msg")):
+        name = f"{path.parents[1].name}/msg/{path.stem}"
+        store.register(get_types_from_msg(path.read_text(), name))
+    return store
+
+
+TYPESTORE = _build_typestore()
+_T = TYPESTORE.types
+
+Time: Any = _T["builtin_interfaces/msg/Time"]
+Header: Any = _T["std_msgs/msg/Header"]
+Image: Any = _T["sensor_msgs/msg/Image"]
+JointState: Any = _T["sensor_msgs/msg/JointState"]
+PoseStamped: Any = _T["geometry_msgs/msg/PoseStamped"]
+WrenchStamped: Any = _T["geometry_msgs/msg/WrenchStamped"]
+Sample: Any = _T["sonoflow_msgs/msg/Sample"]
+Tick: Any = _T["sonoflow_msgs/msg/Tick"]
+Summary: Any = _T["sonoflow_msgs/msg/Summary"]
+
+
+def msgtype_of(obj: Any) -> str:
+    """The ROS 2 type name (``sensor_msgs/msg/Image``) of a message class or instance."""
+    name = getattr(obj, "__msgtype__", None)
+    if not isinstance(name, str):
+        raise MessageError(f"{obj!r} is not a message type (no __msgtype__)")
+    return name
+
+
+def message_class(msgtype: str) -> type:
+    """The class of a registered type name; a clear error names unknown ones."""
+    try:
+        return _T[msgtype]
+    except KeyError:
+        raise MessageError(f"unknown message type {msgtype!r}") from None
+
+
+def encode(msg: Any) -> memoryview:
+    """CDR bytes of ``msg`` (little endian, as ROS 2 and rmw_zenoh write them)."""
+    msgtype = msgtype_of(msg)
+    try:
+        return TYPESTORE.serialize_cdr(msg, msgtype)
+    except Exception as exc:  # rosbags raises assorted errors for wrong field values
+        raise MessageError(f"cannot encode {msgtype}: {type(exc).__name__}: {exc}") from exc
+
+
+def decode(payload: bytes | memoryview, msgtype: str) -> Any:
+    """Decode CDR bytes as ``msgtype``; arrays come back as zero-copy numpy views of ``payload``."""
+    try:
+        return TYPESTORE.deserialize_cdr(payload, msgtype)
+    except Exception as exc:  # untrusted bytes: struct, index, unicode and value errors alike
+        raise MessageError(
+            f"payload of {len(payload)} bytes is not a valid {msgtype}: {type(exc).__name__}: {exc}"
+        ) from exc
+
+
+@cache
+def msgdef(msgtype: str) -> str:
+    """The ros2msg schema text MCAP stores for ``msgtype`` (with its dependencies)."""
+    return TYPESTORE.generate_msgdef(msgtype)[0]
+
+
+@cache
+def has_header(msgtype: str) -> bool:
+    """Whether the type's first field is a std_msgs/Header (so its stamp sits at a fixed offset)."""
+    fields = TYPESTORE.fielddefs[msgtype][1]
+    if not fields:
+        return False
+    name, (_kind, spec) = fields[0]
+    return name == "header" and spec == HEADER_TYPE
+
+
+def header(stamp_ns: int, frame_id: str = "") -> Any:
+    return Header(stamp=time_from_ns(stamp_ns), frame_id=frame_id)
+
+
+def time_from_ns(stamp_ns: int) -> Any:
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def stamp_ns_of(msg: Any) -> int | None:
+    """Header stamp in ns, or None for a type without a header."""
+    hdr = getattr(msg, "header", None)
+    if hdr is None:
+        return None
+    return int(hdr.stamp.sec) * 1_000_000_000 + int(hdr.stamp.nanosec)
+
+
+_CDR_STAMP = struct.Struct("<iI")
+
+
+def stamp_ns_from_cdr(payload: bytes | memoryview, msgtype: str) -> int | None:
+    """Header stamp read straight from CDR bytes (4-byte encapsulation header, then sec, nanosec).
+
+    The recorder uses this to set MCAP publish_time without decoding whole images.
+    """
+    if not has_header(msgtype) or len(payload) < 12:
+        return None
+    sec, nanosec = _CDR_STAMP.unpack_from(payload, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def image_from_array(array: np.ndarray, *, stamp_ns: int, frame_id: str = "") -> Any:
+    """A ``sensor_msgs/Image`` (mono8 or mono16) holding ``array`` (rows, cols)."""
+    if array.ndim != 2 or array.dtype not in (np.uint8, np.uint16):
+        raise MessageError(f"image array must be 2-D uint8 or uint16, got {array.dtype} {array.shape}")
+    rows, cols = array.shape
+    encoding = "mono8" if array.dtype == np.uint8 else "mono16"
+    data = np.ascontiguousarray(array).reshape(-1).view(np.uint8)
+    return Image(
+        header=header(stamp_ns, frame_id),
+        height=rows,
+        width=cols,
+        encoding=encoding,
+        is_bigendian=0,
+        step=cols * array.dtype.itemsize,
+        data=data,
+    )
+
+
+def array_from_image(msg: Any) -> np.ndarray:
+    """The pixels of a mono8/mono16 ``sensor_msgs/Image`` as a (height, width) view."""
+    dtypes = {"mono8": np.uint8, "mono16": np.uint16, "8UC1": np.uint8, "16UC1": np.uint16}
+    dtype = dtypes.get(msg.encoding)
+    if dtype is None:
+        raise MessageError(f"image encoding {msg.encoding!r} is not supported (mono8, mono16)")
+    expected = msg.height * msg.width * np.dtype(dtype).itemsize
+    if len(msg.data) != expected or msg.step != msg.width * np.dtype(dtype).itemsize:
+        raise MessageError(
+            f"image data has {len(msg.data)} bytes, step {msg.step}; "
+            f"{msg.width}x{msg.height} {msg.encoding} needs {expected}"
+        )
+    return np.asarray(msg.data).view(dtype).reshape(msg.height, msg.width)

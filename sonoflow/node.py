@@ -1,0 +1,339 @@
+"""One operator as a process: Zenoh in, OperatorHost in the middle, Zenoh out.
+
+Started by the launcher (or a compose service) as ``python -m sonoflow.node FLOW --operator ID
+--connect ENDPOINT``. Subscriber callbacks only queue raw bytes; decoding, the operator and
+publishing all run on the main thread, in the order the stamp merge releases messages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from sonoflow.errors import MessageError, SonoflowError
+from sonoflow.flow import Flow, OperatorSpec, load_flow
+from sonoflow.harness import tick
+from sonoflow.host import OperatorHost, Output
+from sonoflow.messages import decode
+from sonoflow.transport import (
+    GapCounter,
+    SequencedPublisher,
+    alive_key,
+    control_key,
+    open_client,
+    status_key,
+    unpack_attachment,
+)
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_SETUP_FAILED = 3
+STATUS_PERIOD_S = 0.5
+TRACEBACK_BEGIN = "--- traceback of operator "
+TRACEBACK_END = "--- end of traceback ---"
+START_WAIT_S = 120.0
+
+log = logging.getLogger("sonoflow.node")
+
+
+@dataclass
+class PortQueue:
+    """Raw arrivals of one input; a full queue drops its oldest entry and counts it."""
+
+    key: str
+    maxlen: int
+    items: deque[tuple[bytes, bytes | None]] = field(default_factory=deque)
+    dropped: int = 0
+
+
+class Inbox:
+    """Where Zenoh's threads leave samples for the main thread, one bounded queue per input."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.ports: dict[str, PortQueue] = {}
+        self.control: deque[str] = deque()
+
+    def add_port(self, port: str, key: str, maxlen: int) -> None:
+        self.ports[port] = PortQueue(key=key, maxlen=maxlen)
+
+    def on_sample(self, port: str, sample: zenoh.Sample) -> None:
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+        payload = sample.payload.to_bytes()
+        with self.cond:
+            queue = self.ports[port]
+            if len(queue.items) >= queue.maxlen:
+                queue.items.popleft()
+                queue.dropped += 1
+            queue.items.append((payload, attachment))
+            self.cond.notify()
+
+    def on_control(self, sample: zenoh.Sample) -> None:
+        with self.cond:
+            self.control.append(sample.payload.to_bytes().decode(errors="replace"))
+            self.cond.notify()
+
+    def take(self, timeout_s: float) -> tuple[list[tuple[str, bytes, bytes | None]], list[str]]:
+        with self.cond:
+            if not self.control and not any(q.items for q in self.ports.values()):
+                self.cond.wait(timeout_s)
+            data = [(port, *item) for port, q in self.ports.items() for item in q.items]
+            for q in self.ports.values():
+                q.items.clear()
+            control = list(self.control)
+            self.control.clear()
+        return data, control
+
+
+class Timers:
+    """Ticks on wall-clock pacing with logical stamps (index * period), so counts are deterministic."""
+
+    def __init__(self, periods_ns: dict[str, int]) -> None:
+        self.periods_ns = periods_ns
+        self.next_index = dict.fromkeys(periods_ns, 0)
+        self.t0_ns = 0
+
+    def start(self) -> None:
+        self.t0_ns = time.monotonic_ns()
+
+    def due(self) -> list[tuple[str, Any]]:
+        """Every tick whose time has come, in stamp order (ties by port order)."""
+        now_ns = time.monotonic_ns() - self.t0_ns
+        out: list[tuple[int, int, str, Any]] = []
+        for rank, (port, period_ns) in enumerate(self.periods_ns.items()):
+            while self.next_index[port] * period_ns <= now_ns:
+                index = self.next_index[port]
+                out.append((index * period_ns, rank, port, tick(index, period_ns)))
+                self.next_index[port] += 1
+        out.sort(key=lambda e: (e[0], e[1]))
+        return [(port, msg) for _, _, port, msg in out]
+
+    def seconds_to_next(self) -> float:
+        if not self.periods_ns:
+            return STATUS_PERIOD_S
+        now_ns = time.monotonic_ns() - self.t0_ns
+        nxt = min(self.next_index[p] * period for p, period in self.periods_ns.items())
+        return max(0.0, (nxt - now_ns) / 1e9)
+
+
+class Node:
+    def __init__(self, flow: Flow, spec: OperatorSpec, session: zenoh.Session, *, instance: int) -> None:
+        self.flow = flow
+        self.spec = spec
+        self.session = session
+        self.instance = instance
+        ns = flow.namespace
+        self.log = logging.getLogger(f"sonoflow.op.{spec.id}")
+        ordered = [p for p, i in spec.inputs.items() if i.ordered]
+        self.host = OperatorHost(
+            spec.cls,
+            operator_id=spec.id,
+            config=spec.config,
+            seed=flow.seed,
+            wired_inputs=list(spec.inputs),
+            unordered_inputs=[p for p in spec.inputs if p not in ordered],
+            log=self.log,
+        )
+        self.inbox = Inbox()
+        self.timers = Timers({p: i.period_ns for p, i in spec.inputs.items() if i.kind == "timer" and i.period_ns})
+        self.publishers = {
+            port: SequencedPublisher(session, out.key, out.msgtype, instance=instance)
+            for port, out in spec.outputs.items()
+        }
+        self.gaps = GapCounter()
+        self.undecodable: dict[str, int] = {}
+        self.in_by_port = dict.fromkeys(spec.inputs, 0)
+        self.out_by_port = dict.fromkeys(spec.outputs, 0)
+        self.state = "setup"
+        self._subscribers = []
+        for port, inp in spec.inputs.items():
+            if inp.kind == "timer" or inp.key is None:
+                continue
+            self.inbox.add_port(port, inp.key, inp.queue_size)
+            self._subscribers.append(session.declare_subscriber(inp.key, self._on_sample_for(port)))
+        self._subscribers.append(session.declare_subscriber(control_key(ns, spec.id), self.inbox.on_control))
+        self._subscribers.append(session.declare_subscriber(control_key(ns, "start"), self.inbox.on_control))
+        self._status_pub = session.declare_publisher(status_key(ns, spec.id))
+        self._token: Any = None
+        self._last_status_s = 0.0
+
+    def _on_sample_for(self, port: str) -> Callable[[zenoh.Sample], None]:
+        return lambda sample: self.inbox.on_sample(port, sample)
+
+    # -- status -----------------------------------------------------------------------------------
+    def publish_status(self, *, force: bool = False, error: str | None = None) -> None:
+        now_s = time.monotonic()
+        if not force and now_s - self._last_status_s < STATUS_PERIOD_S:
+            return
+        self._last_status_s = now_s
+        status = {
+            "id": self.spec.id,
+            "instance": self.instance,
+            "state": self.state,
+            "in": sum(self.in_by_port.values()),
+            "out": sum(self.out_by_port.values()),
+            "in_by_port": self.in_by_port,
+            "out_by_port": self.out_by_port,
+            "missed": sum(self.gaps.missed.values()),
+            "dropped": sum(q.dropped for q in self.inbox.ports.values()),
+            "undecodable": self.undecodable,
+            "error": error,
+        }
+        self._status_pub.put(json.dumps(status))
+
+    # -- lifecycle --------------------------------------------------------------------------------
+    def setup(self) -> None:
+        self.host.setup()
+        self.state = "ready"
+        self._token = self.session.liveliness().declare_token(alive_key(self.flow.namespace, self.spec.id))
+        self.publish_status(force=True)
+
+    def wait_for_start(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            _, control = self.inbox.take(0.2)
+            if "start" in control:
+                return True
+            if "stop" in control:
+                return False
+            self.publish_status()
+        raise SonoflowError(f"operator {self.spec.id!r}: no start signal within {timeout_s:.0f} s")
+
+    def run(self, stop_event: threading.Event) -> None:
+        self.state = "running"
+        self.timers.start()
+        while not self.host.finished:
+            if stop_event.is_set():
+                self.host.ctx.finish()
+                break
+            for port, msg in self.timers.due():
+                self.in_by_port[port] += 1
+                self._publish(self.host.push(port, msg))
+                if self.host.finished:
+                    break
+            data, control = self.inbox.take(min(self.timers.seconds_to_next(), STATUS_PERIOD_S))
+            if "stop" in control:
+                self.host.ctx.finish()
+            for port, payload, raw_att in data:
+                self._on_raw(port, payload, raw_att)
+            self.publish_status()
+        self.state = "stopping"
+        self._publish(self.host.stop())
+        for pub in self.publishers.values():
+            pub.end()
+        self.state = "done"
+        self.publish_status(force=True)
+
+    def _on_raw(self, port: str, payload: bytes, raw_att: bytes | None) -> None:
+        key = self.inbox.ports[port].key
+        att = unpack_attachment(raw_att)
+        if att is not None:
+            self.gaps.observe(key, att)
+            if att.end_of_stream:
+                self._publish(self.host.end_input(port))
+                return
+        msgtype = self.spec.inputs[port].msgtype
+        try:
+            msg = decode(payload, msgtype)
+        except MessageError as exc:
+            count = self.undecodable.get(key, 0) + 1
+            self.undecodable[key] = count
+            if count == 1:
+                self.log.error("undecodable payload on key %r (input %r): %s; skipping such payloads", key, port, exc)
+            return
+        self.in_by_port[port] += 1
+        self._publish(self.host.push(port, msg))
+
+    def _publish(self, outputs: list[Output]) -> None:
+        for port, msg in outputs:
+            self.publishers[port].put_message(msg)
+            self.out_by_port[port] += 1
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+        for sub in self._subscribers:
+            sub.undeclare()
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to SIGTERM us when the launcher dies, so no operator outlives it."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sonoflow.node")
+    parser.add_argument("flow")
+    parser.add_argument("--operator", required=True)
+    parser.add_argument("--connect", required=True)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--instance", type=int, default=0)
+    parser.add_argument("--no-wait", action="store_true", help="start at once (restarts, compose)")
+    parser.add_argument("--parent-pid", type=int)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
+    if args.parent_pid:
+        _die_with_parent()
+        if os.getppid() != args.parent_pid:
+            return EXIT_FAILED
+    stop_event = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
+    signal.signal(signal.SIGINT, lambda *_: stop_event.set())
+
+    try:
+        flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides)
+    except SonoflowError as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_SETUP_FAILED
+    spec = flow.operators.get(args.operator)
+    if spec is None:
+        print(f"flow {flow.name!r} has no operator {args.operator!r}", file=sys.stderr)
+        return EXIT_SETUP_FAILED
+    session = open_client(args.connect)
+    node: Node | None = None
+    phase = "setup"
+    try:
+        node = Node(flow, spec, session, instance=args.instance)
+        node.setup()
+        phase = "start"
+        if not args.no_wait and not node.wait_for_start(START_WAIT_S):
+            return EXIT_OK
+        phase = "run"
+        node.run(stop_event)
+        return EXIT_OK
+    except Exception as exc:
+        where = {"setup": "in setup", "start": "waiting for start", "run": "while running"}[phase]
+        tb = traceback.format_exc()
+        sys.stderr.write(f"{TRACEBACK_BEGIN}{spec.id!r} ({spec.use}) failed {where} ---\n{tb}{TRACEBACK_END}\n")
+        sys.stderr.flush()
+        if node is not None:
+            node.state = "failed"
+            node.publish_status(force=True, error=f"{type(exc).__name__}: {exc}")
+        return EXIT_SETUP_FAILED if phase == "setup" else EXIT_FAILED
+    finally:
+        if node is not None:
+            node.close()
+        session.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

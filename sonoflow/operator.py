@@ -1,0 +1,87 @@
+"""The operator API: declared ports, a typed config, and a lifecycle the runtime drives.
+
+An operator never touches Zenoh, the wall clock or global randomness: the runtime hands it messages
+in stamp order, a generator seeded from the flow seed and its id, and a logger. That is what makes a
+replay through it reproduce the live run byte for byte.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import logging
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from sonoflow.errors import OperatorError
+
+Emitted = Iterable[tuple[str, Any]] | None
+"""What ``on_input``/``on_stop`` return: ``(output_port, message)`` pairs, or None."""
+Yields = Iterator[tuple[str, Any]]
+"""The annotation for hooks written as generators."""
+
+
+class NoConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+def derive_rng(seed: int, operator_id: str) -> np.random.Generator:
+    """A generator that depends only on the flow seed and the operator id (not on start order)."""
+    id_key = int.from_bytes(hashlib.sha256(operator_id.encode()).digest()[:8], "little")
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, id_key])))
+
+
+@dataclass
+class Context:
+    """What an operator may use besides its inputs."""
+
+    operator_id: str
+    config: Any
+    seed: int
+    rng: np.random.Generator
+    log: logging.Logger
+    finished: bool = field(default=False)
+
+    def finish(self) -> None:
+        """Say this operator has produced all it will: the runtime calls on_stop and ends it."""
+        self.finished = True
+
+
+class Operator:
+    """Base class. Subclasses set ``Config``, ``inputs`` and ``outputs`` and override hooks."""
+
+    Config: ClassVar[type[BaseModel]] = NoConfig
+    inputs: ClassVar[Mapping[str, type]] = {}
+    outputs: ClassVar[Mapping[str, type]] = {}
+
+    def setup(self, ctx: Context) -> None:
+        """Allocate state; raising here fails the operator's start."""
+
+    def on_input(self, port: str, msg: Any, ctx: Context) -> Emitted:
+        """Handle one message; return or yield ``(port, message)`` pairs."""
+        return None
+
+    def on_stop(self, ctx: Context) -> Emitted:
+        """Flush: called once, after the inputs ended or the operator finished."""
+        return None
+
+
+def load_operator_class(target: str) -> type[Operator]:
+    """Import ``package.module:ClassName`` and check that it is an Operator."""
+    module_name, sep, attr = target.partition(":")
+    if not sep or not module_name or not attr:
+        raise OperatorError(f"operator target {target!r} must look like 'package.module:ClassName'")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        raise OperatorError(f"cannot import module {module_name!r} for {target!r}: {exc}") from exc
+    cls = getattr(module, attr, None)
+    if cls is None:
+        raise OperatorError(f"module {module_name!r} has no attribute {attr!r}")
+    if not (isinstance(cls, type) and issubclass(cls, Operator)):
+        raise OperatorError(f"{target!r} is not a sonoflow.operator.Operator subclass")
+    return cls

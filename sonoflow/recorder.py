@@ -1,0 +1,225 @@
+"""The recorder process: every key of a flow into one MCAP file.
+
+Zenoh's callback only appends to an unbounded queue (never blocking Zenoh's threads, so the
+recorder keeps up with bursts); a writer thread turns samples into MCAP messages. Sequence gaps are
+counted per key and written when the file closes. End-of-stream markers are not recorded: they
+tell the recorder when every stream is complete so it can close without losing a tail.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import logging
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from sonoflow import __version__
+from sonoflow.errors import SonoflowError
+from sonoflow.flow import Flow, load_flow
+from sonoflow.mcapio import RecordingWriter
+from sonoflow.messages import message_class, msgdef, stamp_ns_from_cdr
+from sonoflow.transport import (
+    RECORDER_ID,
+    GapCounter,
+    alive_key,
+    control_key,
+    msgtype_from_encoding,
+    open_client,
+    status_key,
+    unpack_attachment,
+)
+
+log = logging.getLogger("sonoflow.recorder")
+END_WAIT_S = 2.0
+_STOP = object()
+
+
+def build_metadata(flow: Flow) -> dict[str, dict[str, str]]:
+    """What a recording needs to be understood later: the flow itself, seed, code revision, versions."""
+    try:
+        revision = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=False
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=5, check=False,
+        ).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        revision, dirty = "", ""
+    versions = {"sonoflow": __version__, "python": sys.version.split()[0]}
+    for dist in ("eclipse-zenoh", "mcap", "rosbags", "numpy", "scipy", "pydantic", "torch", "pybullet"):
+        try:
+            versions[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return {
+        "sonoflow.flow": {
+            "name": flow.name,
+            "namespace": flow.namespace,
+            "seed": str(flow.seed),
+            "path": str(flow.path or ""),
+            "yaml": flow.text,
+        },
+        "sonoflow.build": {"git_revision": (revision or "unknown") + ("-dirty" if dirty else "")},
+        "sonoflow.versions": versions,
+    }
+
+
+class Recorder:
+    def __init__(self, flow: Flow, session: zenoh.Session, out_path: Path, *, chunk_size: int | None = None):
+        self.flow = flow
+        self.session = session
+        self.out_path = out_path
+        self.key_types = flow.output_types()
+        for spec in flow.operators.values():
+            for inp in spec.inputs.values():
+                if inp.kind == "key" and inp.key:
+                    self.key_types.setdefault(inp.key, inp.msgtype)
+        wanted = flow.record.keys if flow.record else None
+        self.wanted = set(wanted) if wanted else None
+        kwargs: dict[str, Any] = {"chunk_size": chunk_size} if chunk_size else {}
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        self.writer = RecordingWriter(out_path, **kwargs)
+        for name, data in build_metadata(flow).items():
+            self.writer.add_metadata(name, data)
+        self.samples: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.gaps = GapCounter()
+        self.ended: set[str] = set()
+        self.written = 0
+        self.received = 0
+        self.unknown_type: dict[str, int] = {}
+        self.stop_requested = threading.Event()
+        exprs = {f"{flow.namespace}/**"} | {k for k in self.key_types if not k.startswith(flow.namespace + "/")}
+        self._subs = [session.declare_subscriber(expr, self._on_sample) for expr in sorted(exprs)]
+        self._subs.append(
+            session.declare_subscriber(control_key(flow.namespace, RECORDER_ID), lambda s: self.stop_requested.set())
+        )
+        self._status = session.declare_publisher(status_key(flow.namespace, RECORDER_ID))
+        self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
+        self._thread.start()
+        self._token = session.liveliness().declare_token(alive_key(flow.namespace, RECORDER_ID))
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+        self.samples.put(
+            (str(sample.key_expr), sample.payload.to_bytes(), attachment, str(sample.encoding), time.time_ns())
+        )
+
+    def _write_loop(self) -> None:
+        while True:
+            item = self.samples.get()
+            if item is _STOP:
+                return
+            self._write(*item)
+
+    def _write(self, key: str, payload: bytes, raw_att: bytes | None, encoding: str, log_time_ns: int) -> None:
+        self.received += 1
+        att = unpack_attachment(raw_att)
+        if att is not None:
+            self.gaps.observe(key, att)
+            if att.end_of_stream:
+                self.ended.add(key)
+                return
+        if self.wanted is not None and key not in self.wanted:
+            return
+        msgtype = msgtype_from_encoding(encoding) or self.key_types.get(key)
+        if msgtype is None:
+            self.unknown_type[key] = self.unknown_type.get(key, 0) + 1
+            if self.unknown_type[key] == 1:
+                log.warning("key %r: payload with no message type (encoding %r); not recorded", key, encoding)
+            return
+        try:
+            message_class(msgtype)
+        except SonoflowError:
+            self.unknown_type[key] = self.unknown_type.get(key, 0) + 1
+            if self.unknown_type[key] == 1:
+                log.warning("key %r: unknown message type %r; not recorded", key, msgtype)
+            return
+        self.writer.add_channel(key, msgtype, msgdef(msgtype))
+        stamp_ns = stamp_ns_from_cdr(payload, msgtype)
+        self.writer.write(
+            key,
+            payload,
+            log_time_ns=log_time_ns,
+            publish_time_ns=stamp_ns if stamp_ns is not None else log_time_ns,
+            sequence=att.sequence if att else 0,
+        )
+        self.written += 1
+
+    def publish_status(self, state: str) -> None:
+        status = {
+            "id": RECORDER_ID,
+            "state": state,
+            "in": self.received,
+            "out": self.written,
+            "missed": sum(self.gaps.missed.values()),
+            "queue": self.samples.qsize(),
+        }
+        self._status.put(json.dumps(status))
+
+    def wait_for_streams_to_end(self, timeout_s: float) -> None:
+        """Give in-flight messages time to arrive: until every seen flow key ended, or the timeout."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            seen = set(self.gaps.last)
+            if seen and seen <= self.ended:
+                return
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self.samples.put(_STOP)
+        self._thread.join()
+        self.writer.close(missed_per_key=dict(self.gaps.missed))
+        self._token.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sonoflow.recorder")
+    parser.add_argument("flow")
+    parser.add_argument("--connect", required=True)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--parent-pid", type=int)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
+    if args.parent_pid:
+        from sonoflow.node import _die_with_parent
+
+        _die_with_parent()
+    flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides)
+    session = open_client(args.connect)
+    chunk_size = flow.record.chunk_size if flow.record else None
+    recorder = Recorder(flow, session, Path(args.out), chunk_size=chunk_size)
+    terminated = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: terminated.set())
+    signal.signal(signal.SIGINT, lambda *_: terminated.set())
+    try:
+        while not (recorder.stop_requested.is_set() or terminated.is_set()):
+            recorder.publish_status("running")
+            recorder.stop_requested.wait(0.5)
+        if recorder.stop_requested.is_set():
+            recorder.wait_for_streams_to_end(END_WAIT_S)
+    finally:
+        recorder.close()
+        recorder.publish_status("done")
+        session.close()
+    missed = sum(recorder.gaps.missed.values())
+    log.info("recorded %d messages to %s (%d missed)", recorder.written, args.out, missed)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""The transport-free engine: stamp merge, lifecycle, output checks, seeded generators."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from operators.butterworth import ButterworthFilter, design_butterworth
+from operators.demo import DemoSource
+from sonoflow.errors import OperatorError
+from sonoflow.harness import run_operator
+from sonoflow.host import OperatorHost, StampMerge
+from sonoflow.messages import Sample, header
+from sonoflow.operator import Context, Operator, derive_rng
+
+TICKS = {"frame_tick": 10**9 // 30, "sample_tick": 4_000_000}
+
+
+def sample(stamp_ns: int, value: float = 0.0) -> Any:
+    return Sample(header=header(stamp_ns), value=value)
+
+
+def test_merge_releases_in_stamp_order_whatever_the_arrival_order() -> None:
+    rng = np.random.default_rng(5)
+    streams = {"a": list(range(0, 1000, 7)), "b": list(range(3, 1000, 11)), "c": list(range(1, 1000, 13))}
+    expected = sorted((s, "abc".index(p), p) for p, stamps in streams.items() for s in stamps)
+    for _ in range(20):
+        cursors = dict.fromkeys(streams, 0)
+        merge = StampMerge(list(streams))
+        released = []
+        while any(cursors[p] < len(streams[p]) for p in streams):
+            port = rng.choice([p for p in streams if cursors[p] < len(streams[p])])
+            stamp = streams[port][cursors[port]]
+            cursors[port] += 1
+            merge.push(port, stamp, stamp)
+            if cursors[port] == len(streams[port]):
+                merge.end(port)
+            released.extend((item, port) for port, item in merge.pop_ready())
+        assert released == [(s, p) for s, _, p in expected]
+
+
+def test_merge_waits_for_a_silent_input_until_it_ends() -> None:
+    merge = StampMerge(["a", "b"])
+    merge.push("a", 10, "a10")
+    assert list(merge.pop_ready()) == []
+    merge.end("b")
+    assert list(merge.pop_ready()) == [("a", "a10")]
+
+
+def test_unordered_inputs_bypass_the_merge() -> None:
+    merge = StampMerge(["a", "b", "cmd"], unordered=["cmd"])
+    merge.push("a", 10, "a10")
+    merge.push("cmd", 99, "cmd99")
+    assert list(merge.pop_ready()) == [("cmd", "cmd99")]
+
+
+def test_pushing_after_end_is_an_error() -> None:
+    merge = StampMerge(["a"])
+    merge.end("a")
+    with pytest.raises(OperatorError, match="after it ended"):
+        merge.push("a", 1, None)
+
+
+def test_streaming_filter_equals_batch_filter() -> None:
+    rng = np.random.default_rng(1)
+    values = rng.standard_normal(500)
+    msgs = [sample(i * 4_000_000, float(v)) for i, v in enumerate(values)]
+    out = run_operator(ButterworthFilter, {"signal": msgs}, config={"cutoff_hz": 10.0, "order": 3})
+    sos = design_butterworth(cutoff_hz=10.0, sample_rate_hz=250.0, order=3)
+    np.testing.assert_allclose([m.value for _, m in out], signal.sosfilt(sos, values), rtol=0, atol=1e-12)
+    assert [m.header for _, m in out] == [m.header for m in msgs]
+
+
+def test_demo_source_is_a_function_of_seed_and_id() -> None:
+    def run(seed: int, op_id: str = "source") -> list[bytes]:
+        out = run_operator(DemoSource, config={"duration_s": 0.5}, timers=TICKS, seed=seed, operator_id=op_id)
+        return [bytes(m.data) if port == "image" else repr(m.value).encode() for port, m in out]
+
+    first = run(7)
+    assert first == run(7)
+    assert first != run(8)
+    assert first != run(7, "other")
+    out = run_operator(DemoSource, config={"duration_s": 0.5}, timers=TICKS, seed=7)
+    assert sum(port == "image" for port, _ in out) == 16  # ticks k * (1e9 // 30) ns < 0.5 s: k = 0..15
+    assert sum(port == "signal" for port, _ in out) == 125
+
+
+def test_derived_generators_differ_per_operator_and_repeat_per_seed() -> None:
+    assert derive_rng(1, "a").integers(1 << 60) == derive_rng(1, "a").integers(1 << 60)
+    assert derive_rng(1, "a").integers(1 << 60) != derive_rng(1, "b").integers(1 << 60)
+    assert derive_rng(1, "a").integers(1 << 60) != derive_rng(2, "a").integers(1 << 60)
+
+
+class _BadPort(Operator):
+    inputs = {"signal": Sample}
+    outputs = {"out": Sample}
+
+    def on_input(self, port: str, msg: Any, ctx: Context) -> Any:
+        return [("outt", msg)]
+
+
+class _BadType(_BadPort):
+    def on_input(self, port: str, msg: Any, ctx: Context) -> Any:
+        return [("out", header(0))]
+
+
+def test_an_undeclared_output_port_is_named() -> None:
+    with pytest.raises(OperatorError, match=r"emitted on unknown output port 'outt' \(declares \['out'\]\)"):
+        run_operator(_BadPort, {"signal": [sample(1)]})
+
+
+def test_a_wrong_output_type_is_named() -> None:
+    with pytest.raises(OperatorError, match=r"emitted std_msgs__msg__Header on 'out'.*sonoflow_msgs/msg/Sample"):
+        run_operator(_BadType, {"signal": [sample(1)]})
+
+
+def test_finish_stops_delivery_and_on_stop_runs_once() -> None:
+    host = OperatorHost(DemoSource, operator_id="s", config={"duration_s": 0.01}, wired_inputs=["frame_tick"])
+    host.setup()
+    from sonoflow.harness import tick
+
+    assert len(host.push("frame_tick", tick(0, 10**9 // 30))) == 1
+    assert host.push("frame_tick", tick(1, 10**9 // 30)) == []
+    assert host.finished
+    assert host.stop() == [] and host.stop() == []
