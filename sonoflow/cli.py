@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from sonoflow.errors import SonoflowError
+from sonoflow.errors import FlowError, SonoflowError
 
 EXIT_BAD_INPUT = 2
 
@@ -352,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         code: int = args.func(args)
         return code
+    except FlowError as exc:  # already one located problem per line
+        print(exc, file=sys.stderr)
+        return EXIT_BAD_INPUT
     except SonoflowError as exc:
         print(f"sonoflow {args.command}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -360,14 +360,29 @@ def _locate(root: Any, loc: Sequence[str | int], *, at_key: bool = False) -> tup
     for index, part in enumerate(loc):
         last = index == len(loc) - 1
         if isinstance(node, CommentedMap) and not isinstance(part, int) and part in node:
-            line, col = node.lc.key(part) if (last and at_key) else node.lc.value(part)
-            node = node[part]
+            owner = _key_owner(node, part)
+            if owner is None:
+                break
+            value = owner[part]
+            use_key = (last and at_key) or value is None  # an empty value has no position of its own
+            line, col = owner.lc.key(part) if use_key else owner.lc.value(part)
+            node = value
         elif isinstance(node, CommentedSeq) and isinstance(part, int) and 0 <= part < len(node):
             line, col = node.lc.item(part)
             node = node[part]
         else:
             break
     return line + 1, col + 1
+
+
+def _key_owner(node: CommentedMap, key: Any) -> CommentedMap | None:
+    """The mapping that spells ``key`` in the file: ``node`` itself or one merged in with ``<<``."""
+    if key in node.lc.data:
+        return node
+    for merged in getattr(node, "merge", ()):
+        if isinstance(merged, CommentedMap) and key in merged:
+            return _key_owner(merged, key)
+    return None
 
 
 def _unwrap(tp: Any) -> Any:
@@ -462,6 +477,8 @@ class _Problems:
                 msg = f"expected a mapping, got {_yaml_type(err.get('input'))}"
             elif kind == "list_type":
                 msg = f"expected a list, got {_yaml_type(err.get('input'))}"
+            elif kind.endswith("_type") and "input" in err:
+                msg += f", got {_yaml_type(err['input'])}"
             elif kind == "value_error":
                 msg = msg.removeprefix("Value error, ")
             if note is not None:
@@ -566,7 +583,9 @@ def _read_yaml(text: str, problems: _Problems) -> Any:
         mark = exc.problem_mark or exc.context_mark
         line, col = (mark.line + 1, mark.column + 1) if mark is not None else (1, 1)
         problem = exc.problem or exc.context or "cannot parse"
-        if exc.context and exc.problem and exc.context_mark is not None:
+        if exc.context and exc.problem and problem.startswith("but "):
+            problem = f"{exc.context}, {problem}"
+        elif exc.context and exc.problem and exc.context_mark is not None:
             problem += f" ({exc.context} at line {exc.context_mark.line + 1})"
         problems.add(line, col, "", f"invalid YAML: {problem}")
         return None

@@ -402,7 +402,9 @@ class Launcher:
                 os.killpg(rec.proc.pid, signal.SIGKILL)
                 rec.proc.wait()
         self._join_reader(rec)
-        if rec.proc.returncode != 0:
+        rec.exit_code = rec.proc.returncode
+        rec.outcome = "done" if rec.exit_code == 0 else f"failed (exit code {rec.exit_code})"
+        if rec.exit_code != 0:
             self.console.line(f"[{RECORDER_ID}] failed (exit code {rec.proc.returncode})")
             self.failed = True
 

@@ -28,9 +28,12 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from sonoflow.errors import RecordingError
 
 __all__ = [
+    "DEFAULT_CHUNK_SIZE",
+    "DEFAULT_MAX_CHUNK_AGE_NS",
     "MAX_CHUNK_UNCOMPRESSED_BYTES",
     "MAX_RECORD_BYTES",
     "MISSED_METADATA",
+    "RECOVERED_METADATA",
     "KeyStats",
     "RecordedMessage",
     "Recording",
@@ -180,8 +183,12 @@ class RecordingWriter:
         self._chunk_start_ns = 0
         self.chunks_written = 0
         self.messages_written = 0
-        self._io(lambda: self._writer.start(profile=profile, library=_library()))
-        self._sync()
+        try:
+            self._io(lambda: self._writer.start(profile=profile, library=_library()))
+            self._sync()
+        except BaseException:
+            self._file.close()
+            raise
 
     # context manager -------------------------------------------------------------
     def __enter__(self) -> RecordingWriter:
@@ -210,9 +217,7 @@ class RecordingWriter:
         schema_id = self._schema_ids.get(msgtype)
         if schema_id is None:
             data = msgdef.encode("utf-8")
-            schema_id = self._io(
-                lambda: self._writer.register_schema(name=msgtype, encoding="ros2msg", data=data)
-            )
+            schema_id = self._io(lambda: self._writer.register_schema(name=msgtype, encoding="ros2msg", data=data))
             self._schema_ids[msgtype] = schema_id
             self._msgdefs[msgtype] = msgdef
             self._chunk_bytes += 21 + len(msgtype) + len(data)
@@ -268,10 +273,7 @@ class RecordingWriter:
             self._chunk_start_ns = log_time_ns
         self._chunk_messages += 1
         self._chunk_bytes += _MESSAGE_OVERHEAD_BYTES + len(data)
-        if (
-            self._chunk_bytes >= self._chunk_size
-            or log_time_ns - self._chunk_start_ns >= self._max_chunk_age_ns
-        ):
+        if self._chunk_bytes >= self._chunk_size or log_time_ns - self._chunk_start_ns >= self._max_chunk_age_ns:
             self.flush()
 
     def poll(self, now_ns: int) -> bool:
@@ -315,9 +317,7 @@ class RecordingWriter:
         try:
             self.flush()
             self._io(
-                lambda: self._writer.add_metadata(
-                    MISSED_METADATA, {k: str(int(v)) for k, v in sorted(missed.items())}
-                )
+                lambda: self._writer.add_metadata(MISSED_METADATA, {k: str(int(v)) for k, v in sorted(missed.items())})
             )
             self._io(self._writer.finish)
             self._sync()
@@ -583,8 +583,7 @@ class _Scanner:
             where = _where(opcode, pos, None)
             if length > MAX_RECORD_BYTES:
                 raise RecordingError(
-                    f"{self.path}: {where}: claims a length of {length} bytes, "
-                    f"over the {MAX_RECORD_BYTES}-byte cap"
+                    f"{self.path}: {where}: claims a length of {length} bytes, over the {MAX_RECORD_BYTES}-byte cap"
                 )
             left = size - pos - _REC_HEAD.size
             if length > left:
@@ -700,17 +699,13 @@ class _Scanner:
                 inner = _Body(record, self.path, _where(opcode, pos, offset))
                 yield self._schema(inner) if opcode == _OP_SCHEMA else self._channel(inner)
             elif opcode in _OP_NAMES:
-                raise RecordingError(
-                    f"{self.path}: {_where(opcode, pos, offset)}: not allowed inside a chunk"
-                )
+                raise RecordingError(f"{self.path}: {_where(opcode, pos, offset)}: not allowed inside a chunk")
             pos = start + length
 
     def _inflate(self, body: _Body, compression: str, records: memoryview, size: int) -> bytes | memoryview:
         if compression == "":
             if len(records) != size:
-                raise body.fail(
-                    f"uncompressed chunk holds {len(records)} bytes, uncompressed_size says {size}"
-                )
+                raise body.fail(f"uncompressed chunk holds {len(records)} bytes, uncompressed_size says {size}")
             return records
         if compression not in ("zstd", "lz4"):
             raise body.fail(f"unsupported chunk compression {compression!r}")
@@ -727,8 +722,7 @@ class _Scanner:
     def _message(self, record: memoryview, pos: int, chunk_offset: int | None) -> _Message:
         if len(record) < _MSG_HEAD.size:
             raise RecordingError(
-                f"{self.path}: {_where(_OP_MESSAGE, pos, chunk_offset)}: "
-                f"{len(record)} bytes is too short for a Message"
+                f"{self.path}: {_where(_OP_MESSAGE, pos, chunk_offset)}: {len(record)} bytes is too short for a Message"
             )
         channel_id, sequence, log_time_ns, publish_time_ns = _MSG_HEAD.unpack_from(record)
         if channel_id not in self.channels:
@@ -1070,10 +1064,7 @@ def format_info(info: RecordingInfo) -> str:
     ]
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     for row in [header, *rows]:
-        cells = [
-            cell.ljust(w) if i < 2 else cell.rjust(w)
-            for i, (cell, w) in enumerate(zip(row, widths, strict=True))
-        ]
+        cells = [cell.ljust(w) if i < 2 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths, strict=True))]
         lines.append("  ".join(cells).rstrip())
     shown = {n: d for n, d in info.metadata.items() if n != MISSED_METADATA}
     if shown:

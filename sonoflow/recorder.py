@@ -117,7 +117,11 @@ class Recorder:
 
     def _write_loop(self) -> None:
         while True:
-            item = self.samples.get()
+            try:
+                item = self.samples.get(timeout=0.02)
+            except queue.Empty:
+                self.writer.poll(time.time_ns())  # a quiet key must not keep a chunk open for long
+                continue
             if item is _STOP:
                 return
             self._write(*item)

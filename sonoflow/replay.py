@@ -172,7 +172,8 @@ def replay(
                 route(op, host.end_input(port), last_ns)
             route(op, host.stop(), last_ns)
     if writer:
-        writer.close()
+        missed = rec.metadata.get("sonoflow.missed", {})
+        writer.close(missed_per_key={k: int(v) for k, v in missed.items() if k not in produced})
     result.duration_ns = last_ns - (first_ns or last_ns)
     if compare:
         for key in sorted(produced):

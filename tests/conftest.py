@@ -1,0 +1,39 @@
+"""Shared helpers: run the real CLI in a real subprocess, read real recordings."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from sonoflow.mcapio import read_recording
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def sonoflow_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "sonoflow.cli", *args]
+
+
+def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    """Run ``sonoflow ARGS`` from the repo root and capture its output."""
+    return subprocess.run(
+        sonoflow_cmd(*args), cwd=REPO, capture_output=True, text=True, timeout=timeout,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"}, check=False,
+    )
+
+
+def payloads_by_key(path: Path) -> dict[str, list[bytes]]:
+    out: dict[str, list[bytes]] = defaultdict(list)
+    for m in read_recording(path).messages():
+        out[m.key].append(m.payload)
+    return dict(out)
+
+
+@pytest.fixture
+def repo() -> Path:
+    return REPO

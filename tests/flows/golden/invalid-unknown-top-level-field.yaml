@@ -1,0 +1,5 @@
+flow: typo
+seeed: 3
+opertors:
+  - id: source
+    use: operators.demo:DemoSource

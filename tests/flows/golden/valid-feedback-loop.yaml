@@ -1,0 +1,15 @@
+# A feedback loop is legal: each filter feeds the other.
+flow: loop
+operators:
+  - id: sink
+    use: operators.demo:SummarySink
+    inputs: {image: source/image, signal: second/filtered}
+  - id: second
+    use: operators.butterworth:ButterworthFilter
+    inputs: {signal: first/filtered}
+  - id: first
+    use: operators.butterworth:ButterworthFilter
+    inputs: {signal: second/filtered}
+  - id: source
+    use: operators.demo:DemoSource
+    inputs: {frame_tick: timer/hz/30}
