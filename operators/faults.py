@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -15,17 +16,19 @@ class InjectedFault(RuntimeError):
 
 
 class FaultyPassThrough(Operator):
-    """Passes samples through and raises in setup, or on the n-th message (counted per instance)."""
+    """Passes samples through; can hang or raise in setup, or raise on the n-th message of an instance."""
 
     class Config(BaseModel):
         model_config = ConfigDict(frozen=True, extra="forbid")
         fail_in: Literal["never", "setup", "message"] = "message"
         after_messages: int = Field(10, ge=0)
+        setup_delay_s: float = Field(0.0, ge=0, description="hang in setup, to test start deadlines")
 
     inputs = {"signal": Sample}
     outputs = {"signal": Sample}
 
     def setup(self, ctx: Context) -> None:
+        time.sleep(ctx.config.setup_delay_s)  # a stand-in for a device that is slow to open
         if ctx.config.fail_in == "setup":
             raise InjectedFault(f"setup of {ctx.operator_id!r} fails as configured")
         self._seen = 0

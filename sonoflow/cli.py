@@ -145,7 +145,14 @@ def cmd_echo(args: argparse.Namespace) -> int:
     done = threading.Event()
     count = [0]
 
+    lock = threading.Lock()
+
     def on_sample(sample: Any) -> None:
+        with lock:
+            if not done.is_set():
+                show(sample)
+
+    def show(sample: Any) -> None:
         att = unpack_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
         if att is not None and att.end_of_stream:
             print(f"--- {sample.key_expr}: end of stream after {att.sequence} messages", flush=True)

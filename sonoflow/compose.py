@@ -1,7 +1,8 @@
 """Compose file for a flow spread over containers: one Zenoh router, one service per operator.
 
 Every service connects to the router as a client (``--connect``), exactly as operators do under the
-embedded launcher, so the same flow file runs on one machine or many.
+embedded launcher, so the same flow file runs on one machine or many. With no launcher to release
+them, operators start with ``--barrier``: once every operator of the flow (and the recorder) is up.
 """
 
 from __future__ import annotations
@@ -55,6 +56,6 @@ def compose_yaml(flow: Flow, flow_path: str) -> str:
         service(
             op.id,
             ["python", "-m", "sonoflow.node", flow_path, "--operator", op.id, "--connect", connect,
-             *seed, "--no-wait"],
+             *seed, "--barrier"],
         )
     return "\n".join(lines) + "\n"

@@ -250,14 +250,22 @@ class Launcher:
             child = Child(id=spec.id, spec=spec, argv=[*self._base_argv("sonoflow.node"), "--operator", spec.id])
             self.children[spec.id] = child
             self._spawn(child)
-        if not self._wait_ready(list(self.children.values()), None):
+        stop_phase = 0
+        stop_since = 0.0
+        if self._wait_ready(list(self.children.values()), None):
+            session.put(control_key(ns, "start"), b"start")
+        elif self.interrupts:  # interrupted while starting: nothing ran, so everyone may stop at once
+            self.stop_reason = "interrupted"
+            self.console.line("stopping flow: interrupted before it started")
+            stop_phase, stop_since = 2, time.monotonic()
+            for c in self.children.values():
+                if c.running:
+                    session.put(control_key(ns, c.id), b"stop")
+        else:
             self.failed = True
             self._stop_everything()
             return 1
-        session.put(control_key(ns, "start"), b"start")
         t_start = time.monotonic()
-        stop_phase = 0
-        stop_since = 0.0
         while True:
             now = time.monotonic()
             self._reap(now)

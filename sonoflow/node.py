@@ -30,6 +30,7 @@ from sonoflow.harness import tick
 from sonoflow.host import OperatorHost, Output
 from sonoflow.messages import decode
 from sonoflow.transport import (
+    RECORDER_ID,
     GapCounter,
     SequencedPublisher,
     alive_key,
@@ -202,16 +203,42 @@ class Node:
         self._token = self.session.liveliness().declare_token(alive_key(self.flow.namespace, self.spec.id))
         self.publish_status(force=True)
 
-    def wait_for_start(self, timeout_s: float) -> bool:
+    def wait_for_start(self, timeout_s: float, stop_event: threading.Event) -> bool:
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not stop_event.is_set():
             _, control = self.inbox.take(0.2)
             if "start" in control:
                 return True
             if "stop" in control:
                 return False
             self.publish_status()
+        if stop_event.is_set():
+            return False
         raise SonoflowError(f"operator {self.spec.id!r}: no start signal within {timeout_s:.0f} s")
+
+    def wait_for_peers(self, timeout_s: float) -> None:
+        """Start once every operator of the flow (and its recorder) is up: the barrier compose uses."""
+        ns = self.flow.namespace
+        wanted = set(self.flow.operators) | ({RECORDER_ID} if self.flow.record else set())
+        seen: set[str] = set()
+        lock = threading.Lock()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            with lock:
+                seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
+
+        sub = self.session.liveliness().declare_subscriber(alive_key(ns), on_token, history=True)
+        deadline = time.monotonic() + timeout_s
+        try:
+            while time.monotonic() < deadline:
+                with lock:
+                    if wanted <= seen:
+                        return
+                self.publish_status()
+                time.sleep(0.05)
+        finally:
+            sub.undeclare()
+        raise SonoflowError(f"operator {self.spec.id!r}: peers {sorted(wanted - seen)} not up within {timeout_s:.0f} s")
 
     def run(self, stop_event: threading.Event) -> None:
         self.state = "running"
@@ -287,7 +314,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int)
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--instance", type=int, default=0)
-    parser.add_argument("--no-wait", action="store_true", help="start at once (restarts, compose)")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--no-wait", action="store_true", help="start at once (a restarted operator)")
+    start.add_argument("--barrier", action="store_true",
+                       help="start when every operator of the flow is up (no launcher, e.g. compose)")
     parser.add_argument("--parent-pid", type=int)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
@@ -315,7 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         node = Node(flow, spec, session, instance=args.instance)
         node.setup()
         phase = "start"
-        if not args.no_wait and not node.wait_for_start(START_WAIT_S):
+        if args.barrier:
+            node.wait_for_peers(START_WAIT_S)
+        elif not args.no_wait and not node.wait_for_start(START_WAIT_S, stop_event):
             return EXIT_OK
         phase = "run"
         node.run(stop_event)

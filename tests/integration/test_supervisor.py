@@ -1,0 +1,140 @@
+"""The launcher as a supervisor: deadlines, graceful stops, signals, and no orphans."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+from sonoflow.mcapio import read_recording
+from tests.conftest import REPO, run_cli, sonoflow_cmd
+
+
+def our_processes(marker: str) -> list[int]:
+    """PIDs of live processes whose command line mentions ``marker`` (a flow path unique to a test)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            state = (entry / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if marker in cmdline and "sonoflow." in cmdline and state != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+def wait_until(predicate: object, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():  # type: ignore[operator]
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def private_flow(tmp_path: Path, name: str = "demo.yaml") -> Path:
+    """A copy of the demo flow under a unique path, so its processes can be found in /proc."""
+    path = tmp_path / name
+    path.write_text((REPO / "flows/demo.yaml").read_text())
+    return path
+
+
+def test_a_start_deadline_fails_the_run_and_leaves_nothing_behind() -> None:
+    t0 = time.monotonic()
+    result = run_cli("run", "tests/flows/slow-start.yaml", "--no-record", "--grace", "1")
+    assert result.returncode == 1
+    assert "[slow] did not become ready within its start deadline of 3 s" in result.stderr
+    assert time.monotonic() - t0 < 25
+    assert our_processes("tests/flows/slow-start.yaml") == []
+
+
+def test_duration_stops_sources_first_and_everyone_ends_well(tmp_path: Path) -> None:
+    rec = tmp_path / "long.mcap"
+    result = run_cli("run", "flows/demo.yaml", "--set", "source.duration_s=600", "--duration", "2",
+                     "--record", str(rec))
+    assert result.returncode == 0, result.stderr
+    assert "stopping flow: duration reached" in result.stderr
+    assert "[sink] INFO summary:" in result.stderr  # the sink drained and flushed
+    recording = read_recording(rec)
+    assert recording.complete
+    signal_count = sum(1 for _ in recording.messages(keys=["demo/source/signal"]))
+    filtered_count = sum(1 for _ in recording.messages(keys=["demo/filter/filtered"]))
+    assert signal_count > 100 and filtered_count == signal_count
+
+
+def test_ctrl_c_stops_gracefully_and_keeps_the_recording(tmp_path: Path) -> None:
+    flow = private_flow(tmp_path)
+    rec = tmp_path / "interrupted.mcap"
+    proc = subprocess.Popen(
+        sonoflow_cmd("run", str(flow), "--set", "source.duration_s=600", "--record", str(rec)),
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    assert wait_until(lambda: rec.exists() and rec.stat().st_size > 2_000_000, 60), "no data recorded"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "stopping flow: interrupted" in err
+    assert read_recording(rec).complete
+    assert "[sink] INFO summary:" in err
+    assert wait_until(lambda: our_processes(str(flow)) == [], 5)
+
+
+def test_ctrl_c_while_starting_ends_everyone_quickly_and_cleanly(tmp_path: Path) -> None:
+    flow = private_flow(tmp_path)
+    proc = subprocess.Popen(
+        sonoflow_cmd("run", str(flow), "--no-record"),
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    assert wait_until(lambda: len(our_processes(str(flow))) >= 4, 60)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "stopping flow: interrupted" in err
+    assert wait_until(lambda: our_processes(str(flow)) == [], 5)
+
+
+def test_a_killed_launcher_leaves_no_orphans(tmp_path: Path) -> None:
+    flow = private_flow(tmp_path)
+    proc = subprocess.Popen(
+        sonoflow_cmd("run", str(flow), "--set", "source.duration_s=600", "--no-record"),
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    assert wait_until(lambda: len(our_processes(str(flow))) >= 4, 60)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert wait_until(lambda: our_processes(str(flow)) == [], 10), our_processes(str(flow))
+
+
+def test_a_killed_recorder_leaves_a_readable_file_that_recover_completes(tmp_path: Path) -> None:
+    flow = private_flow(tmp_path)
+    rec = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        sonoflow_cmd("run", str(flow), "--set", "source.duration_s=600", "--record", str(rec), "--grace", "1"),
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+    def recorder_pid() -> int | None:
+        for pid in our_processes(str(flow)):
+            if b"sonoflow.recorder" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                return pid
+        return None
+
+    assert wait_until(lambda: recorder_pid() is not None and rec.exists() and rec.stat().st_size > 5_000_000, 60)
+    os.kill(recorder_pid() or 0, signal.SIGKILL)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1  # the recorder did not end well, so neither did the run
+    assert "[_recorder] failed (exit code -9)" in err
+    info = run_cli("info", str(rec))
+    assert info.returncode == 0 and "truncated" in info.stdout
+    fixed = tmp_path / "fixed.mcap"
+    recovered = run_cli("recover", str(rec), "--out", str(fixed))
+    assert recovered.returncode == 0 and read_recording(fixed).complete
+    kept = [m.sequence for m in read_recording(fixed).messages(keys=["demo/source/signal"])]
+    assert kept and kept == list(range(1, len(kept) + 1))  # a clean prefix, no holes

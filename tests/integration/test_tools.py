@@ -1,0 +1,132 @@
+"""The inspection tools against live flows, compose output, and a flow spread over an external router."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+from sonoflow.compose import compose_yaml
+from sonoflow.flow import load_flow
+from sonoflow.launcher import runtime_file
+from sonoflow.mcapio import read_recording
+from sonoflow.transport import free_loopback_endpoint, open_router
+from tests.conftest import REPO, payloads_by_key, run_cli, sonoflow_cmd
+
+
+def start_long_demo(tmp_path: Path, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        sonoflow_cmd("run", "flows/demo.yaml", "--set", "source.duration_s=600", *extra),
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+
+
+def stop(proc: subprocess.Popen[str]) -> str:
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    return err
+
+
+def test_echo_and_hz_inspect_a_running_flow(tmp_path: Path) -> None:
+    proc = start_long_demo(tmp_path, "--no-record")
+    try:
+        deadline = time.monotonic() + 60
+        while not runtime_file("demo").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        echo = run_cli("echo", "demo/filter/filtered", "--count", "3", "--timeout", "60", timeout=90)
+        hz = run_cli("hz", "demo/source/image", "--duration", "3", timeout=90)
+    finally:
+        err = stop(proc)
+    assert proc.returncode == 0, err
+    assert echo.returncode == 0, echo.stderr
+    assert echo.stdout.count("--- demo/filter/filtered (sonoflow_msgs/msg/Sample) seq ") == 3
+    assert "'value':" in echo.stdout and "'frame_id': 'demo_sensor'" in echo.stdout
+    rates = [float(r) for r in re.findall(r"demo/source/image:\s+([\d.]+) Hz", hz.stdout)]
+    assert rates and 20 < rates[-1] < 40, hz.stdout
+
+
+def test_echo_without_a_running_flow_says_so() -> None:
+    result = run_cli("echo", "nosuchflow/x/y", "--count", "1")
+    assert result.returncode == 2
+    assert "no running flow with namespace 'nosuchflow'" in result.stderr
+
+
+def test_graph_and_check() -> None:
+    graph = run_cli("graph", "flows/demo.yaml")
+    assert graph.returncode == 0
+    assert 'op_source -->|"signal → signal"| op_filter' in graph.stdout
+    assert 'op_filter -->|"filtered → signal"| op_sink' in graph.stdout
+    check = run_cli("check", "flows/demo.yaml")
+    assert check.returncode == 0 and "3 operators" in check.stdout
+
+
+def test_the_repo_compose_file_is_the_generated_one() -> None:
+    flow = load_flow(REPO / "flows/demo.yaml")
+    assert (REPO / "compose.yaml").read_text() == compose_yaml(flow, "flows/demo.yaml")
+
+
+def test_compose_commands_run_a_flow_on_an_external_router(tmp_path: Path) -> None:
+    """What the compose services do, as plain processes: a router, then every service by itself."""
+    endpoint = free_loopback_endpoint()
+    router = open_router(endpoint)
+    flow = load_flow(REPO / "flows/demo.yaml", overrides=["source.duration_s=1"])
+    rec = tmp_path / "compose.mcap"
+    procs = []
+    try:
+        for line in compose_yaml(flow, "flows/demo.yaml").splitlines():
+            if not line.strip().startswith("command: [\"python\""):
+                continue
+            argv = json.loads(line.split("command: ", 1)[1])
+            argv = [a.replace("tcp/zenoh:7447", endpoint).replace("recordings/demo-7.mcap", str(rec)) for a in argv]
+            argv += ["--set", "source.duration_s=1"]
+            procs.append(subprocess.Popen([sonoflow_cmd()[0], *argv[1:]], cwd=REPO,
+                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+        recorder, *operators = procs
+        for p in operators:
+            out, _ = p.communicate(timeout=90)
+            assert p.returncode == 0, out
+        time.sleep(0.5)
+        recorder.send_signal(signal.SIGTERM)
+        out, _ = recorder.communicate(timeout=30)
+        assert recorder.returncode == 0, out
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        router.close()
+    counts = {k: len(v) for k, v in payloads_by_key(rec).items()}
+    assert counts == {"demo/source/image": 31, "demo/source/signal": 250, "demo/filter/filtered": 250,
+                      "demo/sink/summary": 1}
+
+
+def test_a_stalled_subscriber_does_not_stall_the_flow(tmp_path: Path) -> None:
+    rec = tmp_path / "stalled.mcap"
+    proc = start_long_demo(tmp_path, "--record", str(rec))
+    frozen = None
+    try:
+        deadline = time.monotonic() + 60
+        while not runtime_file("demo").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        frozen = subprocess.Popen(sonoflow_cmd("echo", "demo/source/image"), cwd=REPO,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(2.0)
+        frozen.send_signal(signal.SIGSTOP)  # a subscriber that stops reading
+        time.sleep(4.0)
+    finally:
+        err = stop(proc)
+        if frozen is not None:
+            frozen.send_signal(signal.SIGKILL)
+            frozen.wait()
+    assert proc.returncode == 0, err
+    recording = read_recording(rec)
+    assert all(v == "0" for v in recording.metadata["sonoflow.missed"].values()), recording.metadata
+    stamps = [m.log_time_ns for m in recording.messages(keys=["demo/source/image"])]
+    worst_gap_s = max(b - a for a, b in itertools.pairwise(stamps)) / 1e9
+    assert worst_gap_s < 0.5, f"image stream paused {worst_gap_s:.2f} s while a subscriber was frozen"
