@@ -83,3 +83,10 @@ def test_replay_with_another_config_reports_the_difference(two_runs: tuple[Path,
                      "--set", "filter.cutoff_hz=3", "--compare")
     assert result.returncode == 1
     assert "DIFFERENT from message 0" in result.stdout
+
+
+def test_the_reference_recording_replays_identically() -> None:
+    result = run_cli("replay", "recordings/reference-demo.mcap", "--flow", "flows/demo.yaml",
+                     "--through", "filter,sink", "--compare")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.stdout.count("identical") == 2

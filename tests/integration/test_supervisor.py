@@ -138,3 +138,13 @@ def test_a_killed_recorder_leaves_a_readable_file_that_recover_completes(tmp_pat
     assert recovered.returncode == 0 and read_recording(fixed).complete
     kept = [m.sequence for m in read_recording(fixed).messages(keys=["demo/source/signal"])]
     assert kept and kept == list(range(1, len(kept) + 1))  # a clean prefix, no holes
+
+
+def test_policy_always_restarts_an_operator_that_ended_well(tmp_path: Path) -> None:
+    rec = tmp_path / "always.mcap"
+    result = run_cli("run", "tests/flows/restart-always.yaml", "--record", str(rec))
+    assert result.returncode == 0, result.stderr
+    assert "[source] restarting (restart 1 of 1)" in result.stderr
+    images = list(read_recording(rec).messages(keys=["always/source/image"]))
+    assert [m.sequence for m in images] == list(range(1, 17)) * 2  # two instances, each from sequence 1
+    assert read_recording(rec).metadata["sonoflow.missed"]["always/source/image"] == "0"

@@ -130,3 +130,37 @@ def test_a_stalled_subscriber_does_not_stall_the_flow(tmp_path: Path) -> None:
     stamps = [m.log_time_ns for m in recording.messages(keys=["demo/source/image"])]
     worst_gap_s = max(b - a for a, b in itertools.pairwise(stamps)) / 1e9
     assert worst_gap_s < 0.5, f"image stream paused {worst_gap_s:.2f} s while a subscriber was frozen"
+
+
+def test_run_can_join_an_external_router(tmp_path: Path) -> None:
+    endpoint = free_loopback_endpoint()
+    router = open_router(endpoint)
+    rec = tmp_path / "joined.mcap"
+    try:
+        result = run_cli("run", "flows/demo.yaml", "--set", "source.duration_s=1", "--connect", endpoint,
+                         "--record", str(rec))
+    finally:
+        router.close()
+    assert result.returncode == 0, result.stderr
+    assert len(payloads_by_key(rec)["demo/filter/filtered"]) == 250
+
+
+def test_play_publishes_a_recording_with_its_timing(tmp_path: Path) -> None:
+    endpoint = free_loopback_endpoint()
+    router = open_router(endpoint)
+    got: list[tuple[str, int]] = []
+    sub = router.declare_subscriber("demo/**", lambda s: got.append((str(s.key_expr), time.monotonic_ns())))
+    try:
+        t0 = time.monotonic()
+        result = run_cli("play", "recordings/reference-demo.mcap", "--rate", "2", "--connect", endpoint)
+        elapsed_s = time.monotonic() - t0
+    finally:
+        sub.undeclare()
+        router.close()
+    assert result.returncode == 0, result.stderr
+    recorded = payloads_by_key(REPO / "recordings/reference-demo.mcap")
+    data = [k for k, _ in got]
+    for key, payloads in recorded.items():
+        assert data.count(key) == len(payloads) + 1, key  # every message, then the end-of-stream marker
+    span_s = (max(t for _, t in got) - min(t for _, t in got)) / 1e9
+    assert 0.3 < span_s < elapsed_s  # ~1 s of recording at rate 2
