@@ -68,8 +68,9 @@ class StatusBoard:
     """Latest status per operator from their status keys, plus rates computed here."""
 
     latest: dict[str, dict[str, Any]] = field(default_factory=dict)
-    rate_hz: dict[str, float] = field(default_factory=dict)
-    _prev: dict[str, tuple[float, int]] = field(default_factory=dict)
+    rate_hz: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """Messages per second in and out, over the last status period or so."""
+    _prev: dict[str, tuple[float, int, int]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_status(self, sample: zenoh.Sample) -> None:
@@ -82,12 +83,13 @@ class StatusBoard:
         with self.lock:
             self.latest[op] = status
             prev = self._prev.get(op)
-            count = int(status.get("out", 0))
+            n_in, n_out = int(status.get("in", 0)), int(status.get("out", 0))
             if prev is not None and now - prev[0] >= 0.4:
-                self.rate_hz[op] = max(0.0, (count - prev[1]) / (now - prev[0]))
-                self._prev[op] = (now, count)
+                dt = now - prev[0]
+                self.rate_hz[op] = (max(0.0, (n_in - prev[1]) / dt), max(0.0, (n_out - prev[2]) / dt))
+                self._prev[op] = (now, n_in, n_out)
             elif prev is None:
-                self._prev[op] = (now, count)
+                self._prev[op] = (now, n_in, n_out)
 
 
 class Console:
@@ -335,6 +337,7 @@ class Launcher:
                 pending = True
             if not pending:
                 return True
+            self._show_status()
             if self.interrupts:
                 return False
             time.sleep(0.02)
@@ -442,9 +445,10 @@ class Launcher:
                 extra.append(f"undecodable {sum(st['undecodable'].values())}")
             if c.restarts:
                 extra.append(f"restarts {c.restarts}")
+            rate_in, rate_out = rates.get(c.id, (0.0, 0.0))
             lines.append(
-                f"  {c.id:<14} {state:<24} in {st.get('in', 0):>8}  out {st.get('out', 0):>8}"
-                f"  {rates.get(c.id, 0.0):>8.1f} msg/s  {'  '.join(extra)}".rstrip()
+                f"  {c.id:<14} {state:<24} in {st.get('in', 0):>8} ({rate_in:7.1f}/s)"
+                f"  out {st.get('out', 0):>8} ({rate_out:7.1f}/s)  {'  '.join(extra)}".rstrip()
             )
         return lines
 
