@@ -1,0 +1,1 @@
+"""Simulated robotic-ultrasound rig: parametric patient, ultrasound emulator, robot and contact."""

@@ -1,0 +1,128 @@
+"""The default autonomous sweep of seed section 6.2.3, as a pure function of sim time.
+
+The probe starts at the sacrum in transverse orientation, the force ramps up to its setpoint
+and settles, then the probe moves cranially up the spine at constant speed (12, 20 or 40 mm/s,
+Table 6.1) under constant force: 10 N for BMI < 23, 15 N otherwise (section 6.2.5: higher BMI
+needs 10-15 N for the vertebrae to show in the force).  Start and stop are smooth trapezoids,
+the acceleration and deceleration the seed's drift filter (section 6.2.5) exists to remove.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from simrig.safety import ProbeCommand
+from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW, TissueSurface
+
+FloatArray = NDArray[np.float64]
+
+SEED_SPEEDS_MPS: tuple[float, ...] = (0.012, 0.020, 0.040)
+SEED_FORCES_N: tuple[float, ...] = (2.0, 10.0, 15.0)
+BMI_FORCE_THRESHOLD = 23.0
+
+
+def default_force_n(bmi: float) -> float:
+    """Sweep force for a subject: 10 N below BMI 23, 15 N at or above."""
+    if not math.isfinite(bmi) or bmi <= 0.0:
+        raise ValueError(f"BMI must be a positive number, got {bmi}")
+    return 10.0 if bmi < BMI_FORCE_THRESHOLD else 15.0
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    speed_mps: float = 0.020
+    length_m: float = 0.20  # sacrum to above L1 at about 10 s (seed: ~10 s breath hold)
+    force_n: float = 10.0
+    start_patient_xy_m: tuple[float, float] = (0.0, 0.0)
+    force_ramp_s: float = 0.5
+    settle_s: float = 0.5
+    acceleration_mps2: float = 0.1
+    quat_patient_xyzw: tuple[float, float, float, float] = TRANSVERSE_QUAT_XYZW
+
+    def __post_init__(self) -> None:
+        if not self.speed_mps > 0.0 or not self.acceleration_mps2 > 0.0:
+            raise ValueError("speed and acceleration must be positive")
+        if not self.length_m >= 0.0 or not self.force_n > 0.0:
+            raise ValueError("length must be non-negative and force positive")
+        if self.force_ramp_s < 0.0 or self.settle_s < 0.0:
+            raise ValueError("ramp and settle times must be non-negative")
+
+    @staticmethod
+    def for_subject(bmi: float, speed_mps: float = 0.020, length_m: float = 0.20) -> SweepConfig:
+        """The seed's protocol for one subject: force from BMI, one of the seed speeds."""
+        return SweepConfig(speed_mps=speed_mps, length_m=length_m, force_n=default_force_n(bmi))
+
+
+@dataclass(frozen=True, eq=False)
+class SweepSetpoint:
+    phase: str  # "ramp", "settle", "move", "done"
+    position_patient_m: FloatArray
+    velocity_patient_mps: FloatArray
+    quat_patient_xyzw: FloatArray
+    force_n: float
+    progress_m: float
+
+
+def _motion_profile(t_s: float, cfg: SweepConfig) -> tuple[float, float, float]:
+    """Distance (m), speed (m/s) and total time (s) of the trapezoidal move at ``t_s``."""
+    v, a, length = cfg.speed_mps, cfg.acceleration_mps2, cfg.length_m
+    if length == 0.0:
+        return 0.0, 0.0, 0.0
+    ramp_d = v * v / (2.0 * a)
+    if 2.0 * ramp_d > length:  # never reaches cruise speed: triangular profile
+        v = math.sqrt(a * length)
+        ramp_d = length / 2.0
+    ramp_t = v / a
+    cruise_t = (length - 2.0 * ramp_d) / v
+    total_t = 2.0 * ramp_t + cruise_t
+    t = min(max(t_s, 0.0), total_t)
+    if t < ramp_t:
+        return 0.5 * a * t * t, a * t, total_t
+    if t < ramp_t + cruise_t:
+        return ramp_d + v * (t - ramp_t), v, total_t
+    rest = total_t - t
+    return length - 0.5 * a * rest * rest, a * rest, total_t
+
+
+def sweep_duration_ns(cfg: SweepConfig) -> int:
+    """Sim time from the first setpoint until the probe stops at the end of the sweep."""
+    _, _, move_t = _motion_profile(0.0, cfg)
+    return round((cfg.force_ramp_s + cfg.settle_s + move_t) * 1e9)
+
+
+def sweep_setpoint(t_ns: int, cfg: SweepConfig, surface: TissueSurface | None = None) -> SweepSetpoint:
+    """Target of the sweep at ``t_ns`` after its start (z on the skin when a surface is given)."""
+    t_s = t_ns / 1e9
+    move_s = t_s - cfg.force_ramp_s - cfg.settle_s
+    if t_s < cfg.force_ramp_s:
+        phase = "ramp"
+        force = cfg.force_n * max(t_s, 0.0) / cfg.force_ramp_s
+    else:
+        force = cfg.force_n
+        phase = "settle" if move_s < 0.0 else "move"
+    distance, speed, move_total = _motion_profile(move_s, cfg)
+    if move_s >= move_total and phase == "move":
+        phase = "done"
+    x, y0 = cfg.start_patient_xy_m
+    y = y0 + distance
+    z = 0.0
+    if surface is not None:
+        z = float(np.asarray(surface.skin_z_m(np.array([x]), np.array([y])), dtype=np.float64)[0])
+    return SweepSetpoint(
+        phase=phase,
+        position_patient_m=np.array([x, y, z], dtype=np.float64),
+        velocity_patient_mps=np.array([0.0, speed if phase == "move" else 0.0, 0.0]),
+        quat_patient_xyzw=np.asarray(cfg.quat_patient_xyzw, dtype=np.float64),
+        force_n=force,
+        progress_m=distance,
+    )
+
+
+def sweep_command(t_ns: int, start_ns: int, cfg: SweepConfig, surface: TissueSurface | None = None) -> ProbeCommand:
+    """The sweep setpoint at sim time ``t_ns`` (sweep begun at ``start_ns``), stamped ``t_ns``."""
+    point = sweep_setpoint(t_ns - start_ns, cfg, surface)
+    return ProbeCommand(t_ns, point.position_patient_m, point.quat_patient_xyzw, point.force_n)

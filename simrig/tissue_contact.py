@@ -1,0 +1,326 @@
+"""The skin as a compliant layer over bone, evaluated per physics step in Python.
+
+PyBullet's own contact on heightfields and meshes chattered by 1.4-5 N and could invert the
+vertebra signal (facts.md), so the probe face is sampled on a grid and each sample presses a
+local soft-tissue column (a Winkler foundation) whose thickness ``h`` is the soft tissue over
+bone at that point.  With strain ``s = penetration / h`` the pressure is
+``p = E (exp(gamma s) - 1) / gamma``: soft at first, stiffening as the tissue compresses, and
+stiffer where the tissue over bone is thin (the column stiffness is ``A E exp(gamma s) / h``).
+
+The tangential force is minus the gradient of the stored elastic energy with respect to a
+sideways shift of the probe, so sliding along a closed path does no net work (only friction
+and damping dissipate).  It contains the skin-slope term ``-p A grad(skin_z)`` and a term from
+the thickness gradient; both flip sign at a spinous process, which gives the two-lobed
+tangential force of seed Fig. 6.6-6.8, larger at higher force and weaker over thicker tissue
+(higher BMI).  Normal damping is Kelvin-Voigt (relaxation time ``viscous_time_s``); friction is
+Coulomb, smoothed near zero speed.
+
+The surfaces are anything with the three vectorised functions of :class:`TissueSurface`
+(the real ``simrig.patient.Patient`` or the analytic phantoms below).  All quantities are in
+the patient frame: origin on the skin midline at the sacrum, y cranial, z out of the back.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from simrig.controller import Pose, cross
+
+FloatArray = NDArray[np.float64]
+
+#: Transverse probe orientation in the patient frame (seed 6.2.1): the probe axis points into
+#: the back (-z), the transducer array lies across the spine (probe x = -x patient) and probe y
+#: runs cranially along the spine, the sweep direction.  A half turn about the y axis.
+TRANSVERSE_QUAT_XYZW: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 0.0)
+
+
+class TissueSurface(Protocol):
+    """Patient geometry the contact model needs; functions are vectorised over points."""
+
+    def skin_z_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray: ...
+
+    def bone_depth_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray: ...
+
+    def soft_tissue_thickness_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray: ...
+
+
+# --------------------------------------------------------------------------- analytic phantoms
+
+
+@dataclass(frozen=True)
+class FlatTissue:
+    """A flat skin at ``skin_height_m`` over a uniform soft layer: the calibration phantom."""
+
+    thickness_m: float
+    skin_height_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.thickness_m > 0.0:
+            raise ValueError("thickness_m must be positive")
+
+    def skin_z_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return np.full(np.broadcast(x_m, y_m).shape, self.skin_height_m, dtype=np.float64)
+
+    def bone_depth_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return np.full(np.broadcast(x_m, y_m).shape, self.thickness_m, dtype=np.float64)
+
+    def soft_tissue_thickness_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return self.bone_depth_m(x_m, y_m)
+
+
+@dataclass(frozen=True)
+class BumpTissue:
+    """Gaussian bone ridges (spinous-process phantoms) under a soft layer.
+
+    The bone top rises by ``bump_height_m`` at each ``bump_y_m`` (Gaussian of ``bump_sigma_m``
+    along y, ``lateral_sigma_m`` across); the skin follows the bone by ``skin_follow`` (0: flat
+    skin, 1: uniform thickness), so the tissue over each ridge is thinner by
+    ``(1 - skin_follow) * bump_height_m``.
+    """
+
+    thickness_m: float = 0.020
+    bump_y_m: tuple[float, ...] = (0.030, 0.065, 0.100)
+    bump_height_m: float = 0.006
+    bump_sigma_m: float = 0.008
+    lateral_sigma_m: float = 0.015
+    skin_follow: float = 0.4
+
+    def __post_init__(self) -> None:
+        if not self.thickness_m > self.bump_height_m * (1.0 - self.skin_follow):
+            raise ValueError("bumps would pierce the skin")
+        if not 0.0 <= self.skin_follow <= 1.0:
+            raise ValueError("skin_follow must be within [0, 1]")
+
+    def _bumps(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        x = np.asarray(x_m, dtype=np.float64)
+        y = np.asarray(y_m, dtype=np.float64)
+        total = np.zeros(np.broadcast(x, y).shape)
+        for centre in self.bump_y_m:
+            total = total + np.exp(-0.5 * ((y - centre) / self.bump_sigma_m) ** 2)
+        lateral = np.exp(-0.5 * (x / self.lateral_sigma_m) ** 2)
+        return np.asarray(self.bump_height_m * total * lateral, dtype=np.float64)
+
+    def skin_z_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return np.asarray(self.skin_follow * self._bumps(x_m, y_m), dtype=np.float64)
+
+    def bone_depth_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return np.asarray(self.thickness_m - (1.0 - self.skin_follow) * self._bumps(x_m, y_m), dtype=np.float64)
+
+    def soft_tissue_thickness_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return self.bone_depth_m(x_m, y_m)
+
+
+@dataclass(frozen=True, eq=False)
+class GriddedTissue:
+    """Any surface sampled once on a regular grid and interpolated bilinearly afterwards.
+
+    The contact model queries 225 points per physics step; a real ``Patient`` ray-marches its
+    implicit bones for ``bone_depth_m`` (~80 ms for 225 points), so it is sampled here once.
+    ``smoothing_m`` blurs the thickness field with a Gaussian: independent tissue columns
+    (a Winkler foundation) know nothing of the shear that spreads load sideways, and the real
+    thickness jumps (11 mm over a spinous process, 50 mm beside it) would otherwise reach the
+    probe as force steps each time a row of face samples crosses an edge.  Outside the grid the
+    edge values continue.
+    """
+
+    x0_m: float
+    y0_m: float
+    step_x_m: float
+    step_y_m: float
+    skin_grid_m: FloatArray  # (nx, ny)
+    bone_grid_m: FloatArray
+    thickness_grid_m: FloatArray
+
+    @staticmethod
+    def from_surface(
+        surface: TissueSurface,
+        x_range_m: tuple[float, float] = (-0.035, 0.035),
+        y_range_m: tuple[float, float] = (-0.04, 0.30),
+        step_x_m: float = 0.001,
+        step_y_m: float = 0.0005,
+        smoothing_m: float = 0.005,
+    ) -> GriddedTissue:
+        nx = round((x_range_m[1] - x_range_m[0]) / step_x_m) + 1
+        ny = round((y_range_m[1] - y_range_m[0]) / step_y_m) + 1
+        if nx < 2 or ny < 2:
+            raise ValueError("grid needs at least 2 x 2 samples")
+        xs = x_range_m[0] + step_x_m * np.arange(nx)
+        ys = y_range_m[0] + step_y_m * np.arange(ny)
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        skin = np.asarray(surface.skin_z_m(gx, gy), dtype=np.float64).reshape(nx, ny)
+        bone = np.asarray(surface.bone_depth_m(gx, gy), dtype=np.float64).reshape(nx, ny)
+        thick = np.asarray(surface.soft_tissue_thickness_m(gx, gy), dtype=np.float64).reshape(nx, ny)
+        bone = np.minimum(bone, 1.0)  # "no bone within reach" (inf) would poison interpolation
+        if smoothing_m > 0.0:
+            from scipy.ndimage import gaussian_filter
+
+            sigma = (smoothing_m / step_x_m, smoothing_m / step_y_m)
+            thick = np.asarray(gaussian_filter(thick, sigma, mode="nearest"), dtype=np.float64)
+        return GriddedTissue(x_range_m[0], y_range_m[0], step_x_m, step_y_m, skin, bone, thick)
+
+    def _interp(self, grid: FloatArray, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        nx, ny = grid.shape
+        fx = np.clip((np.asarray(x_m, dtype=np.float64) - self.x0_m) / self.step_x_m, 0.0, nx - 1.0)
+        fy = np.clip((np.asarray(y_m, dtype=np.float64) - self.y0_m) / self.step_y_m, 0.0, ny - 1.0)
+        ix = np.minimum(fx.astype(np.int64), nx - 2)
+        iy = np.minimum(fy.astype(np.int64), ny - 2)
+        tx, ty = fx - ix, fy - iy
+        g00, g10 = grid[ix, iy], grid[ix + 1, iy]
+        g01, g11 = grid[ix, iy + 1], grid[ix + 1, iy + 1]
+        return np.asarray((1 - tx) * ((1 - ty) * g00 + ty * g01) + tx * ((1 - ty) * g10 + ty * g11), dtype=np.float64)
+
+    def skin_z_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return self._interp(self.skin_grid_m, x_m, y_m)
+
+    def bone_depth_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return self._interp(self.bone_grid_m, x_m, y_m)
+
+    def soft_tissue_thickness_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        return self._interp(self.thickness_grid_m, x_m, y_m)
+
+
+# --------------------------------------------------------------------------- contact model
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    """Probe face and tissue material.  The face is the L8-3's footprint, about 40 x 10 mm."""
+
+    face_width_m: float = 0.040  # along the probe x axis (transducer array)
+    face_length_m: float = 0.010  # along the probe y axis (elevation)
+    samples_x: int = 9
+    samples_y: int = 5
+    youngs_modulus_pa: float = 80e3  # effective (confined) modulus of the Winkler layer
+    stiffening: float = 3.0  # gamma of the exponential stress-strain law
+    min_thickness_m: float = 0.002
+    viscous_time_s: float = 0.01  # Kelvin-Voigt relaxation time of the normal damping
+    friction_coefficient: float = 0.08  # gel on skin
+    friction_smoothing_mps: float = 0.002
+    gradient_step_m: float = 0.0005
+
+    def __post_init__(self) -> None:
+        if self.samples_x < 1 or self.samples_y < 1:
+            raise ValueError("need at least one face sample per axis")
+        if self.youngs_modulus_pa <= 0.0 or self.stiffening <= 0.0:
+            raise ValueError("tissue modulus and stiffening must be positive")
+
+
+@dataclass(frozen=True, eq=False)
+class ContactResult:
+    """Force of the tissue on the probe, patient frame, and where it acts."""
+
+    force_patient_n: FloatArray
+    point_patient_m: FloatArray
+    normal_force_n: float
+    max_penetration_m: float
+    contact_fraction: float
+
+    @property
+    def in_contact(self) -> bool:
+        return self.normal_force_n > 0.0
+
+
+NO_CONTACT = ContactResult(np.zeros(3), np.zeros(3), 0.0, 0.0, 0.0)
+
+
+def face_samples_probe_m(config: ContactConfig) -> FloatArray:
+    """Sample points on the probe face (z = 0 of the probe frame), shape (n, 3)."""
+
+    def centres(width: float, count: int) -> FloatArray:
+        step = width / count
+        return np.asarray(-0.5 * width + step * (np.arange(count) + 0.5), dtype=np.float64)
+
+    gx, gy = np.meshgrid(
+        centres(config.face_width_m, config.samples_x),
+        centres(config.face_length_m, config.samples_y),
+        indexing="ij",
+    )
+    return np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+
+
+def layer_pressure_pa(strain: FloatArray, modulus_pa: float, stiffening: float) -> FloatArray:
+    """``E (exp(gamma s) - 1) / gamma`` for ``s > 0``, else 0 (the tissue cannot pull)."""
+    s = np.maximum(strain, 0.0)
+    return np.asarray(modulus_pa * np.expm1(stiffening * s) / stiffening, dtype=np.float64)
+
+
+def layer_energy_j_per_m3(strain: FloatArray, modulus_pa: float, stiffening: float) -> FloatArray:
+    """Strain energy density, the integral of the pressure over strain."""
+    s = np.maximum(strain, 0.0)
+    g = stiffening
+    return np.asarray(modulus_pa * (np.expm1(g * s) - g * s) / (g * g), dtype=np.float64)
+
+
+def tissue_contact(
+    surface: TissueSurface,
+    patient_from_probe: Pose,
+    linear_velocity_patient_mps: FloatArray,
+    angular_velocity_patient_rad_s: FloatArray,
+    config: ContactConfig,
+    face_probe_m: FloatArray | None = None,
+) -> ContactResult:
+    """Contact force of the tissue on the probe face for one instant; pure numpy.
+
+    Penetration is measured along the patient z axis (the columns are vertical), velocities
+    are those of the probe tip frame.  ``face_probe_m`` lets a caller reuse the sample grid.
+    """
+    face = face_samples_probe_m(config) if face_probe_m is None else face_probe_m
+    n = face.shape[0]
+    area_m2 = config.face_width_m * config.face_length_m / n
+    points = patient_from_probe.apply(face)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    d = config.gradient_step_m
+    # One vectorised call per surface function: centre, +x, -x, +y, -y.
+    xs = np.concatenate([x, x + d, x - d, x, x])
+    ys = np.concatenate([y, y, y, y + d, y - d])
+    skin = np.asarray(surface.skin_z_m(xs, ys), dtype=np.float64).reshape(5, n)
+    thick = np.asarray(surface.soft_tissue_thickness_m(xs, ys), dtype=np.float64).reshape(5, n)
+    thick = np.maximum(thick, config.min_thickness_m)
+    penetration = skin[0] - z
+    contact = penetration > 0.0
+    if not np.any(contact):
+        return NO_CONTACT
+    h = thick[0]
+    strain = penetration / h
+    modulus, gamma = config.youngs_modulus_pa, config.stiffening
+    pressure = layer_pressure_pa(strain, modulus, gamma)
+    skin_grad = np.stack([(skin[1] - skin[2]) / (2 * d), (skin[3] - skin[4]) / (2 * d)])
+    thick_grad = np.stack([(thick[1] - thick[2]) / (2 * d), (thick[3] - thick[4]) / (2 * d)])
+
+    # Elastic tangential force: -dU/d(shift) with U = sum A h w(s).
+    s = np.where(contact, strain, 0.0)
+    energy_per_strain = layer_energy_j_per_m3(s, modulus, gamma)
+    thickness_term = energy_per_strain - s * pressure  # d(h w(s))/dh at fixed penetration
+    grad_energy = area_m2 * (pressure * skin_grad + thickness_term * thick_grad)
+    tangential = -grad_energy.sum(axis=1)
+
+    # Kelvin-Voigt normal damping on the penetration rate of each sample.
+    rel = points - patient_from_probe.position_m
+    point_vel = linear_velocity_patient_mps + cross(angular_velocity_patient_rad_s, rel)
+    penetration_rate = (skin_grad * point_vel[:, :2].T).sum(axis=0) - point_vel[:, 2]
+    stiffness_pa = modulus * np.exp(gamma * s)
+    viscous_pa = config.viscous_time_s * stiffness_pa * penetration_rate / h
+    normal_each = np.where(contact, np.maximum(area_m2 * (pressure + viscous_pa), 0.0), 0.0)
+    normal_n = float(normal_each.sum())
+    if normal_n <= 0.0:
+        return NO_CONTACT
+
+    slide = linear_velocity_patient_mps[:2]
+    speed = math.hypot(float(slide[0]), float(slide[1]))
+    smoothing = math.hypot(speed, config.friction_smoothing_mps)
+    friction = -config.friction_coefficient * normal_n * slide / smoothing
+
+    force = np.array([tangential[0] + friction[0], tangential[1] + friction[1], normal_n], dtype=np.float64)
+    centre = (normal_each[:, None] * points).sum(axis=0) / normal_n
+    return ContactResult(
+        force_patient_n=force,
+        point_patient_m=np.asarray(centre, dtype=np.float64),
+        normal_force_n=normal_n,
+        max_penetration_m=float(penetration.max()),
+        contact_fraction=float(contact.mean()),
+    )
