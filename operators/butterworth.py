@@ -20,15 +20,24 @@ def design_butterworth(
 
 
 class StreamingSos:
-    """Filters one sample at a time, keeping the state between calls, so a stream equals a batch."""
+    """Filters one sample at a time, keeping the state between calls, so a stream equals a batch.
+
+    The same transposed direct form II as ``scipy.signal.sosfilt``, in plain Python floats: a
+    call of sosfilt per sample cost ~40 us, this ~1 us (benchmarks/bench_replay.py).
+    """
 
     def __init__(self, sos: np.ndarray) -> None:
-        self._sos = sos
-        self._zi = np.zeros((sos.shape[0], 2))
+        self._sections = [tuple(float(c) for c in row) for row in sos]
+        self._state = [[0.0, 0.0] for _ in self._sections]
 
     def step(self, value: float) -> float:
-        out, self._zi = signal.sosfilt(self._sos, np.array([value]), zi=self._zi)
-        return float(out[0])
+        x = float(value)
+        for (b0, b1, b2, _a0, a1, a2), z in zip(self._sections, self._state, strict=True):
+            y = b0 * x + z[0]
+            z[0] = b1 * x - a1 * y + z[1]
+            z[1] = b2 * x - a2 * y
+            x = y
+        return x
 
 
 class ButterworthFilter(Operator):

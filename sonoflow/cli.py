@@ -111,11 +111,12 @@ def _session_for(key: str, connect: str | None) -> Any:
     if connect is None:
         namespace = key.split("/", 1)[0]
         marker = runtime_file(namespace)
-        if not marker.exists():
+        running = json.loads(marker.read_text()) if marker.exists() else None
+        if running is None or not Path(f"/proc/{running['pid']}").exists():  # a killed launcher's marker
             raise SonoflowError(
                 f"no running flow with namespace {namespace!r} found ({marker}); start one or pass --connect"
             )
-        connect = json.loads(marker.read_text())["endpoint"]
+        connect = running["endpoint"]
     return open_client(connect)
 
 
@@ -270,7 +271,8 @@ def cmd_compose(args: argparse.Namespace) -> int:
 def cmd_simulate_frame(args: argparse.Namespace) -> int:
     from simrig.render_cli import render_to_png
 
-    render_to_png(args.seed, args.position_mm, args.orientation, args.force_n, Path(args.out),
+    orientation = "paramedian_sagittal" if args.orientation == "sagittal" else args.orientation
+    render_to_png(args.seed, args.position_mm, orientation, args.force_n, Path(args.out),
                   Path(args.mask_out) if args.mask_out else None)
     print(f"wrote {args.out}" + (f" and {args.mask_out}" if args.mask_out else ""))
     return 0

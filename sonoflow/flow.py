@@ -57,7 +57,7 @@ __all__ = [
 ]
 
 TICK_TYPE = msgtype_of(Tick)
-DEFAULT_QUEUE_SIZE = 64
+DEFAULT_QUEUE_SIZE = 256
 RESTART_POLICIES = ("never", "on-failure", "always")
 
 _FLOW_NAME = re.compile(r"[a-z0-9][a-z0-9_-]*")

@@ -41,13 +41,17 @@ def run_host(
 ) -> list[Output]:
     """Feed ``messages`` (port, msg) in the given order plus timer ticks; return all outputs.
 
-    Ticks are merged with the data by stamp so a timer never races ahead of the recording. Without
-    ``until_ns`` a timer-only operator runs until it finishes (bounded by ``max_ticks``).
+    Ticks are merged with the data by stamp so a timer never races ahead of the recording, and
+    end with the data's last stamp unless ``until_ns`` says otherwise. A timer-only operator runs
+    until it finishes (bounded by ``until_ns`` or ``max_ticks``).
     """
     timers = dict(timers or {})
     host.setup()
     out: list[Output] = []
-    data = ((stamp_ns_of(msg) or 0, 1, port, msg) for port, msg in messages)
+    recorded = [(stamp_ns_of(msg) or 0, 1, port, msg) for port, msg in messages]
+    if until_ns is None and recorded:  # timers beside data tick over the data's span, as live
+        until_ns = max(stamp for stamp, *_ in recorded)
+    data = iter(recorded)
     ticks = [timer_ticks(port, period_ns, until_ns) for port, period_ns in timers.items()]
     fed_ticks = 0
     # heapq.merge keeps the data in its recorded order (ties keep input order), ticks by stamp.
@@ -83,5 +87,6 @@ def run_operator(
         pairs = list(inputs)
         ports = sorted({port for port, _ in pairs}, key=list(cls.inputs).index)
     wired = [p for p in cls.inputs if p in set(ports) | set(timers or {})]
-    host = OperatorHost(cls, operator_id=operator_id, config=config, seed=seed, wired_inputs=wired)
+    host = OperatorHost(cls, operator_id=operator_id, config=config, seed=seed, wired_inputs=wired,
+                        timer_inputs=list(timers or {}))
     return run_host(host, pairs, timers=timers, until_ns=until_ns)

@@ -51,9 +51,13 @@ class StampMerge:
     def end(self, port: str) -> None:
         self._ended.add(port)
 
-    @property
-    def all_ended(self) -> bool:
-        return self._ended >= set(self._rank)
+    def advance(self, port: str, watermark_ns: int) -> None:
+        """Promise that ``port`` will bring nothing stamped at or before ``watermark_ns``."""
+        if port in self._watermark_ns and watermark_ns > self._watermark_ns[port]:
+            self._watermark_ns[port] = watermark_ns
+
+    def ended(self, ports: Sequence[str]) -> bool:
+        return self._ended >= set(ports)
 
     def pending(self) -> int:
         return len(self._bypass) + sum(len(q) for q in self._queues.values())
@@ -86,6 +90,7 @@ class OperatorHost:
         seed: int = 0,
         wired_inputs: Sequence[str] | None = None,
         unordered_inputs: Sequence[str] = (),
+        timer_inputs: Sequence[str] = (),
         log: logging.Logger | None = None,
     ) -> None:
         if config is None or isinstance(config, Mapping):
@@ -104,6 +109,9 @@ class OperatorHost:
         if unknown:
             raise OperatorError(f"operator {operator_id!r} has no input port(s) {unknown}")
         self.wired_inputs = ports
+        self._data_inputs = [p for p in ports if p not in set(timer_inputs)]
+        self._timer_inputs = set(timer_inputs)
+        self._last_data_ns = -1
         self._merge = StampMerge(ports, unordered=unordered_inputs)
         self.operator = cls()
         self._stopped = False
@@ -115,15 +123,24 @@ class OperatorHost:
 
     @property
     def finished(self) -> bool:
-        """True once the operator said so, or every wired input ended (a source must say so)."""
-        return self.ctx.finished or (bool(self.wired_inputs) and self._merge.all_ended)
+        """True once the operator said so, or once every data input ended (timers never end, so
+        an operator fed by timers alone must say so itself)."""
+        return self.ctx.finished or (bool(self._data_inputs) and self._merge.ended(self._data_inputs))
 
     def push(self, port: str, msg: Any) -> list[Output]:
         """Queue one message and run the operator on everything the merge now releases."""
         if self.ctx.finished:
             return []
         self.received += 1
-        self._merge.push(port, stamp_ns_of(msg), msg)
+        stamp_ns = stamp_ns_of(msg)
+        if port not in self._timer_inputs and stamp_ns is not None:
+            self._last_data_ns = max(self._last_data_ns, stamp_ns)
+        self._merge.push(port, stamp_ns, msg)
+        return self._drain()
+
+    def advance(self, port: str, watermark_ns: int) -> list[Output]:
+        """A timer's promise: nothing earlier than its next tick will come on ``port``."""
+        self._merge.advance(port, watermark_ns)
         return self._drain()
 
     def end_input(self, port: str) -> list[Output]:
@@ -139,9 +156,12 @@ class OperatorHost:
 
     def _drain(self) -> list[Output]:
         out: list[Output] = []
+        data_ended = bool(self._data_inputs) and self._merge.ended(self._data_inputs)
         for port, msg in self._merge.pop_ready():
             if self.ctx.finished:
                 break
+            if data_ended and port in self._timer_inputs and (stamp_ns_of(msg) or 0) > self._last_data_ns:
+                continue  # ticks past the end of the data: how many fired live is only a matter of timing
             out.extend(self._collect(self.operator.on_input(port, msg, self.ctx)))
         return out
 

@@ -41,6 +41,16 @@ WrenchStamped: Any = _T["geometry_msgs/msg/WrenchStamped"]
 Sample: Any = _T["sonoflow_msgs/msg/Sample"]
 Tick: Any = _T["sonoflow_msgs/msg/Tick"]
 Summary: Any = _T["sonoflow_msgs/msg/Summary"]
+ProbeCommand: Any = _T["sonoflow_msgs/msg/ProbeCommand"]
+RigStatus: Any = _T["sonoflow_msgs/msg/RigStatus"]
+UsImageInfo: Any = _T["sonoflow_msgs/msg/UsImageInfo"]
+VertebraLabel: Any = _T["sonoflow_msgs/msg/VertebraLabel"]
+GroundTruth: Any = _T["sonoflow_msgs/msg/GroundTruth"]
+Point: Any = _T["geometry_msgs/msg/Point"]
+Quaternion: Any = _T["geometry_msgs/msg/Quaternion"]
+Vector3: Any = _T["geometry_msgs/msg/Vector3"]
+Pose: Any = _T["geometry_msgs/msg/Pose"]
+Wrench: Any = _T["geometry_msgs/msg/Wrench"]
 
 
 def msgtype_of(obj: Any) -> str:

@@ -37,6 +37,7 @@ from sonoflow.transport import (
     control_key,
     open_client,
     status_key,
+    tune_allocator,
     unpack_attachment,
 )
 
@@ -88,6 +89,15 @@ class Inbox:
             self.control.append(sample.payload.to_bytes().decode(errors="replace"))
             self.cond.notify()
 
+    def take_control(self, timeout_s: float) -> list[str]:
+        """Control messages only: data that arrives before the start waits in its queue."""
+        with self.cond:
+            if not self.control:
+                self.cond.wait(timeout_s)
+            control = list(self.control)
+            self.control.clear()
+        return control
+
     def take(self, timeout_s: float) -> tuple[list[tuple[str, bytes, bytes | None]], list[str]]:
         with self.cond:
             if not self.control and not any(q.items for q in self.ports.values()):
@@ -123,6 +133,9 @@ class Timers:
         out.sort(key=lambda e: (e[0], e[1]))
         return [(port, msg) for _, _, port, msg in out]
 
+    def next_stamps_ns(self) -> dict[str, int]:
+        return {port: self.next_index[port] * period for port, period in self.periods_ns.items()}
+
     def seconds_to_next(self) -> float:
         if not self.periods_ns:
             return STATUS_PERIOD_S
@@ -147,6 +160,7 @@ class Node:
             seed=flow.seed,
             wired_inputs=list(spec.inputs),
             unordered_inputs=[p for p in spec.inputs if p not in ordered],
+            timer_inputs=[p for p, i in spec.inputs.items() if i.kind == "timer"],
             log=self.log,
         )
         self.inbox = Inbox()
@@ -191,6 +205,7 @@ class Node:
             "out_by_port": self.out_by_port,
             "missed": sum(self.gaps.missed.values()),
             "dropped": sum(q.dropped for q in self.inbox.ports.values()),
+            "dropped_by_key": {q.key: q.dropped for q in self.inbox.ports.values() if q.dropped},
             "undecodable": self.undecodable,
             "error": error,
         }
@@ -206,7 +221,7 @@ class Node:
     def wait_for_start(self, timeout_s: float, stop_event: threading.Event) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not stop_event.is_set():
-            _, control = self.inbox.take(0.2)
+            control = self.inbox.take_control(0.2)
             if "start" in control:
                 return True
             if "stop" in control:
@@ -252,6 +267,9 @@ class Node:
                 self._publish(self.host.push(port, msg))
                 if self.host.finished:
                     break
+            for port, next_ns in self.timers.next_stamps_ns().items():
+                # No earlier tick can come: let data stamped before the next tick through now.
+                self._publish(self.host.advance(port, next_ns - 1))
             data, control = self.inbox.take(min(self.timers.seconds_to_next(), STATUS_PERIOD_S))
             if "stop" in control:
                 self.host.ctx.finish()
@@ -275,7 +293,7 @@ class Node:
                 return
         msgtype = self.spec.inputs[port].msgtype
         try:
-            msg = decode(payload, msgtype)
+            msg = decode(memoryview(payload), msgtype)  # a bytes slice would copy the pixels
         except MessageError as exc:
             count = self.undecodable.get(key, 0) + 1
             self.undecodable[key] = count
@@ -325,6 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         _die_with_parent()
         if os.getppid() != args.parent_pid:
             return EXIT_FAILED
+    tune_allocator()
     stop_event = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: stop_event.set())

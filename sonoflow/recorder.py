@@ -36,6 +36,7 @@ from sonoflow.transport import (
     msgtype_from_encoding,
     open_client,
     status_key,
+    tune_allocator,
     unpack_attachment,
 )
 
@@ -104,6 +105,8 @@ class Recorder:
         self._subs.append(
             session.declare_subscriber(control_key(flow.namespace, RECORDER_ID), lambda s: self.stop_requested.set())
         )
+        self.dropped_by_operator: dict[str, dict[str, int]] = {}
+        self._subs.append(session.declare_subscriber(status_key(flow.namespace), self._on_status))
         self._status = session.declare_publisher(status_key(flow.namespace, RECORDER_ID))
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -114,6 +117,17 @@ class Recorder:
         self.samples.put(
             (str(sample.key_expr), sample.payload.to_bytes(), attachment, str(sample.encoding), time.time_ns())
         )
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        """Keep each operator's input-queue drops: they happen after the recorder saw the message,
+        so sequence gaps cannot show them, yet a replay of such a run will not match it."""
+        try:
+            status = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        dropped = status.get("dropped_by_key")
+        if isinstance(dropped, dict) and dropped:
+            self.dropped_by_operator[str(status.get("id"))] = {str(k): int(v) for k, v in dropped.items()}
 
     def _write_loop(self) -> None:
         while True:
@@ -185,6 +199,9 @@ class Recorder:
             sub.undeclare()
         self.samples.put(_STOP)
         self._thread.join()
+        dropped = {f"{op}:{key}": str(n) for op, keys in sorted(self.dropped_by_operator.items())
+                   for key, n in sorted(keys.items())}
+        self.writer.add_metadata("sonoflow.dropped", dropped)
         self.writer.close(missed_per_key=dict(self.gaps.missed))
         self._token.undeclare()
 
@@ -203,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         from sonoflow.node import _die_with_parent
 
         _die_with_parent()
+    tune_allocator()
     flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides)
     session = open_client(args.connect)
     chunk_size = flow.record.chunk_size if flow.record else None

@@ -84,6 +84,7 @@ def replay(
                 seed=flow.seed,
                 wired_inputs=list(flow.operators[op].inputs),
                 unordered_inputs=[p for p, i in flow.operators[op].inputs.items() if not i.ordered],
+                timer_inputs=[p for p, i in flow.operators[op].inputs.items() if i.kind == "timer"],
             ),
             output_keys={p: o.key for p, o in flow.operators[op].outputs.items()},
         )

@@ -8,6 +8,7 @@ in its attachment, so what DROP costs is counted instead of hidden.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import socket
 import struct
@@ -84,6 +85,31 @@ def msgtype_from_encoding(encoding: Any) -> str | None:
     return text[len(prefix) :] if text.startswith(prefix) else None
 
 
+def _as_buffer(payload: bytes | memoryview) -> bytes | bytearray:
+    """What zenoh's put accepts, without copying the encoder's whole bytearray once more."""
+    if isinstance(payload, memoryview):
+        owner = payload.obj
+        if isinstance(owner, bytearray) and len(owner) == payload.nbytes:
+            return owner
+        return bytes(payload)
+    return payload
+
+
+def tune_allocator() -> None:
+    """Keep glibc from handing large freed blocks back to the OS.
+
+    By default every 480 KB frame lands in fresh mmap'd pages, and faulting them in (~440 minor
+    faults per frame) doubled the latency of one hop in benchmarks/bench_hop_latency.py.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    libc.mallopt(m_mmap_threshold, 16 * 1024 * 1024)
+    libc.mallopt(m_trim_threshold, 64 * 1024 * 1024)
+
+
 @dataclass(frozen=True)
 class Attachment:
     flags: int
@@ -125,9 +151,7 @@ class SequencedPublisher:
 
     def put(self, payload: bytes | memoryview) -> None:
         self.sequence += 1
-        self._publisher.put(
-            bytes(payload), attachment=pack_attachment(self.sequence, instance=self._instance)
-        )
+        self._publisher.put(_as_buffer(payload), attachment=pack_attachment(self.sequence, instance=self._instance))
 
     def put_message(self, msg: Any) -> None:
         if msgtype_of(msg) != self.msgtype:

@@ -67,7 +67,8 @@ def test_an_undecodable_payload_is_counted_once_and_the_operator_keeps_running(t
     try:
         marker = runtime_file("external")
         deadline = time.monotonic() + 60
-        while not marker.exists() and time.monotonic() < deadline:
+        while not (marker.exists() and json.loads(marker.read_text())["pid"] == proc.pid):
+            assert time.monotonic() < deadline, "the flow did not start"
             time.sleep(0.05)
         session = open_client(json.loads(marker.read_text())["endpoint"])
         alive: list[str] = []

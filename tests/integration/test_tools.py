@@ -27,6 +27,18 @@ def start_long_demo(tmp_path: Path, *extra: str) -> subprocess.Popen[str]:
     )
 
 
+def wait_for_flow(proc: subprocess.Popen[str], namespace: str = "demo") -> None:
+    """Until this launcher (not a killed one before it) has written its endpoint and released its operators."""
+    marker = runtime_file(namespace)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if marker.exists() and json.loads(marker.read_text())["pid"] == proc.pid:
+            time.sleep(3.0)  # operators start within about 3 s on a loaded 2-core machine
+            return
+        time.sleep(0.05)
+    raise AssertionError("the flow did not start")
+
+
 def stop(proc: subprocess.Popen[str]) -> str:
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
@@ -36,9 +48,7 @@ def stop(proc: subprocess.Popen[str]) -> str:
 def test_echo_and_hz_inspect_a_running_flow(tmp_path: Path) -> None:
     proc = start_long_demo(tmp_path, "--no-record")
     try:
-        deadline = time.monotonic() + 60
-        while not runtime_file("demo").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for_flow(proc)
         echo = run_cli("echo", "demo/filter/filtered", "--count", "3", "--timeout", "60", timeout=90)
         hz = run_cli("hz", "demo/source/image", "--duration", "3", timeout=90)
     finally:
@@ -111,9 +121,7 @@ def test_a_stalled_subscriber_does_not_stall_the_flow(tmp_path: Path) -> None:
     proc = start_long_demo(tmp_path, "--record", str(rec))
     frozen = None
     try:
-        deadline = time.monotonic() + 60
-        while not runtime_file("demo").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for_flow(proc)
         frozen = subprocess.Popen(sonoflow_cmd("echo", "demo/source/image"), cwd=REPO,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(2.0)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from sonoflow.errors import FlowError
-from sonoflow.flow import Flow, load_flow, parse_flow, parse_timer, to_mermaid
+from sonoflow.flow import DEFAULT_QUEUE_SIZE, Flow, load_flow, parse_flow, parse_timer, to_mermaid
 from sonoflow.messages import Image, Sample, Summary, Tick, msgtype_of
 
 REPO = Path(__file__).resolve().parents[2]
@@ -96,7 +96,7 @@ def test_demo_flow_records() -> None:
         "signal",
         "demo/source/signal",
     )
-    assert (signal.queue_size, signal.ordered) == (64, True)
+    assert (signal.queue_size, signal.ordered) == (DEFAULT_QUEUE_SIZE, True)
     assert sink.outputs["summary"].key == "demo/sink/summary"
     assert flow.record is None
 

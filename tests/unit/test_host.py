@@ -9,11 +9,11 @@ import pytest
 from scipy import signal
 
 from operators.butterworth import ButterworthFilter, design_butterworth
-from operators.demo import DemoSource
+from operators.demo import DemoSource, SummarySink
 from sonoflow.errors import OperatorError
 from sonoflow.harness import run_operator
 from sonoflow.host import OperatorHost, StampMerge
-from sonoflow.messages import Sample, header
+from sonoflow.messages import Sample, header, image_from_array
 from sonoflow.operator import Context, Operator, derive_rng
 
 TICKS = {"frame_tick": 10**9 // 30, "sample_tick": 4_000_000}
@@ -126,3 +126,17 @@ def test_finish_stops_delivery_and_on_stop_runs_once() -> None:
     assert host.push("frame_tick", tick(1, 10**9 // 30)) == []
     assert host.finished
     assert host.stop() == [] and host.stop() == []
+
+
+def test_ticks_past_the_end_of_the_data_are_not_delivered() -> None:
+    """Live, how many ticks fire before an input's end marker arrives is a matter of timing."""
+    host = OperatorHost(SummarySink, operator_id="s", wired_inputs=["image", "signal"], timer_inputs=["image"])
+    host.setup()
+    frames = [image_from_array(np.zeros((2, 2), np.uint8), stamp_ns=t) for t in (0, 10, 20, 30)]
+    host.push("signal", sample(15))
+    for frame in frames:
+        host.push("image", frame)
+    host.end_input("signal")
+    assert host.finished
+    summary = host.stop()[0][1]
+    assert (summary.frames, summary.samples) == (2, 1)  # frames at 0 and 10 precede the last sample

@@ -1,0 +1,26 @@
+# One sweep of the simulated rig along the lumbar spine: planner -> robot (iiwa, FT sensor, skin)
+# -> ultrasound emulator, everything recorded. Ends by itself when the sweep is done.
+flow: rig-sweep
+namespace: rig
+seed: 3
+operators:
+  - id: planner
+    use: simrig.ops.sweep_planner:SweepPlanner
+    config: {speed_mm_s: 20, length_mm: 200}
+    inputs:
+      tick: timer/hz/100
+  - id: robot
+    use: simrig.ops.robot_rig:RobotRig
+    inputs:
+      command: planner/command
+      tick: timer/hz/100
+    start_timeout_s: 60
+  - id: us
+    use: simrig.ops.us_emulator:UsEmulator
+    inputs:
+      probe_pose: robot/probe_pose
+      wrench: robot/wrench
+      frame_tick: timer/hz/30
+    start_timeout_s: 60
+record:
+  path: recordings/{flow}-{seed}.mcap

@@ -1,0 +1,1 @@
+"""The simulated rig as operators: the same keys and message types a real robot and scanner publish."""

@@ -1,0 +1,118 @@
+"""The simulated robot as an operator: iiwa + FT sensor + patient skin, stepped on its tick stamps.
+
+Sim time is the tick stamp: on each tick the physics advances to it and the robot publishes joint
+states, the probe pose in the patient frame, the wrench in the probe frame and its safety status.
+Commands are merged in stamp order with the ticks, so a run is a function of the flow and seed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from simrig.ops.common import PROBE_FRAME, SubjectConfig, ground_truth_msg, pose_from_msg, pose_msg
+from simrig.safety import ProbeCommand as Command
+from simrig.safety import SafetyConfig
+from simrig.tissue_contact import GriddedTissue
+from sonoflow.messages import (
+    GroundTruth,
+    JointState,
+    PoseStamped,
+    ProbeCommand,
+    RigStatus,
+    Tick,
+    Vector3,
+    Wrench,
+    WrenchStamped,
+    header,
+    stamp_ns_of,
+)
+from sonoflow.operator import Context, Operator, Yields
+
+JOINT_NAMES = [f"iiwa_joint_{i + 1}" for i in range(7)]
+
+
+class RobotRig(Operator):
+    """KUKA LBR iiwa under hybrid force/impedance control on a simulated lumbar patient."""
+
+    class Config(BaseModel):
+        model_config = ConfigDict(frozen=True, extra="forbid")
+        subject: SubjectConfig = SubjectConfig()
+        physics_hz: int = Field(1000, gt=0)
+        max_force_n: float = Field(20.0, gt=0, le=40)
+        max_speed_mps: float = Field(0.05, gt=0, le=0.25)
+        stale_after_ms: float = Field(100.0, gt=0)
+        retract_after_ms: float = Field(1000.0, ge=0)
+
+    inputs = {"command": ProbeCommand, "tick": Tick}
+    outputs = {
+        "joint_states": JointState,
+        "probe_pose": PoseStamped,
+        "wrench": WrenchStamped,
+        "status": RigStatus,
+        "ground_truth": GroundTruth,
+    }
+
+    def setup(self, ctx: Context) -> None:
+        from simrig.robot import RigConfig, RobotSim  # pybullet prints on import: only where it runs
+
+        cfg = ctx.config
+        self.patient = cfg.subject.build(ctx.seed)
+        safety = SafetyConfig(
+            max_force_n=cfg.max_force_n,
+            max_speed_mps=cfg.max_speed_mps,
+            stale_after_ns=round(cfg.stale_after_ms * 1e6),
+            retract_after_ns=round(cfg.retract_after_ms * 1e6),
+        )
+        self.sim = RobotSim(RigConfig(physics_hz=cfg.physics_hz, safety=safety),
+                            GriddedTissue.from_surface(self.patient))
+        self._published_truth = False
+        self._mode = ""
+
+    def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
+        stamp_ns = stamp_ns_of(msg) or 0
+        if port == "command":
+            target = pose_from_msg(msg.target)
+            refusal = self.sim.submit_command(
+                Command.make(stamp_ns, target.position_m, target.quat_xyzw, msg.force_n)
+            )
+            if refusal is not None:
+                yield "status", self._status(stamp_ns, event="refused", reason=f"{refusal.code}: {refusal.reason}")
+            return
+        steps = (stamp_ns - self.sim.sim_time_ns) // self.sim.step_ns
+        if steps > 0:
+            self.sim.step(steps)
+        if not self._published_truth:
+            self._published_truth = True
+            yield "ground_truth", ground_truth_msg(self.patient, stamp_ns=stamp_ns)
+        joints = self.sim.joint_state()
+        yield "joint_states", JointState(
+            header=header(stamp_ns, "iiwa_base"), name=JOINT_NAMES,
+            position=joints.positions_rad, velocity=joints.velocities_rad_s, effort=joints.torques_nm,
+        )
+        yield "probe_pose", pose_msg(self.sim.patient_from_probe(), stamp_ns=stamp_ns)
+        wrench = self.sim.probe_wrench()
+        f, t = wrench.force_n, wrench.torque_nm
+        yield "wrench", WrenchStamped(
+            header=header(stamp_ns, PROBE_FRAME),
+            wrench=Wrench(force=Vector3(x=float(f[0]), y=float(f[1]), z=float(f[2])),
+                          torque=Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2]))),
+        )
+        for event in self.sim.pop_events():
+            yield "status", self._status(event.stamp_ns, event=event.kind, reason=event.detail)
+        if self.sim.safety_mode != self._mode:
+            self._mode = str(self.sim.safety_mode)
+            decision = self.sim.last_decision
+            reason = (decision.hold_reason or "") if decision else ""
+            yield "status", self._status(stamp_ns, event="mode", reason=reason)
+
+    def _status(self, stamp_ns: int, *, event: str, reason: str) -> Any:
+        decision = self.sim.last_decision
+        return RigStatus(
+            header=header(stamp_ns, PROBE_FRAME), mode=str(self.sim.safety_mode),
+            in_contact=bool(decision.in_contact) if decision else False, event=event, reason=reason,
+        )
+
+    def on_stop(self, ctx: Context) -> None:
+        self.sim.close()

@@ -1,0 +1,47 @@
+"""The default scan: from the sacrum up the spine, transverse, at constant speed and force (seed 6.2.3)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from simrig.controller import Pose, quat_to_matrix
+from simrig.ops.common import SubjectConfig, pose_msg
+from simrig.sweep import SweepConfig, default_force_n, sweep_setpoint
+from sonoflow.messages import ProbeCommand, Tick, stamp_ns_of
+from sonoflow.operator import Context, Operator, Yields
+
+
+class SweepPlanner(Operator):
+    """Publishes one probe command per tick until the sweep is done, then ends its stream."""
+
+    class Config(BaseModel):
+        model_config = ConfigDict(frozen=True, extra="forbid")
+        subject: SubjectConfig = SubjectConfig()
+        speed_mm_s: float = Field(20.0, gt=0, le=50, description="the seed swept at 12, 20 and 40 mm/s")
+        length_mm: float = Field(200.0, gt=0)
+        force_n: float | None = Field(default=None, gt=0, description="None: 10 N below BMI 23, 15 N above")
+        hold_s: float = Field(0.5, ge=0, description="keep commanding the end pose this long")
+
+    inputs = {"tick": Tick}
+    outputs = {"command": ProbeCommand}
+
+    def setup(self, ctx: Context) -> None:
+        cfg = ctx.config
+        self.patient = cfg.subject.build(ctx.seed)
+        force_n = cfg.force_n if cfg.force_n is not None else default_force_n(self.patient.params.bmi)
+        self.sweep = SweepConfig(speed_mps=cfg.speed_mm_s / 1000, length_m=cfg.length_mm / 1000, force_n=force_n)
+        self._done_ns: int | None = None
+
+    def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
+        stamp_ns = stamp_ns_of(msg) or 0
+        point = sweep_setpoint(stamp_ns, self.sweep, self.patient)
+        if point.phase == "done":
+            self._done_ns = stamp_ns if self._done_ns is None else self._done_ns
+            if stamp_ns - self._done_ns >= ctx.config.hold_s * 1e9:
+                ctx.finish()
+                return
+        target = Pose(point.position_patient_m, quat_to_matrix(point.quat_patient_xyzw))
+        yield "command", ProbeCommand(header=pose_msg(target, stamp_ns=stamp_ns).header,
+                                      target=pose_msg(target, stamp_ns=stamp_ns).pose, force_n=point.force_n)
