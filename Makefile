@@ -28,6 +28,9 @@ bench: setup
 	$(PY) benchmarks/bench_hop_latency.py
 	$(PY) benchmarks/bench_sustained.py
 	$(PY) benchmarks/bench_replay.py
+	$(PY) benchmarks/bench_mcap_writer.py
+	$(PY) benchmarks/bench_us_emulator.py
+	$(PY) benchmarks/bench_rig_physics.py
 
 clean:
 	rm -rf $(VENV)

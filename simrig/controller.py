@@ -178,7 +178,7 @@ class ControllerConfig:
     force_kp: float = 0.5
     force_ki_per_s: float = 15.0
     force_integral_limit_n: float = 5.0
-    force_damping_n_s_per_m: float = 120.0
+    force_damping_n_s_per_m: float = 40.0  # facts.md's 120 resisted following the skin at 40 mm/s
     max_push_force_n: float = 20.0
     speed_limit_mps: float = 0.05
     speed_brake_n_s_per_m: float = 600.0

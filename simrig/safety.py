@@ -99,6 +99,8 @@ class Workspace:
 @dataclass(frozen=True)
 class SafetyConfig:
     max_force_n: float = 20.0
+    force_margin_n: float = 0.1  # setpoints are served at most this far below the limit: on stiff
+    # tissue the sensor's one-step delay makes the force chatter by ~0.02 N around its setpoint
     max_speed_mps: float = 0.05
     speed_margin: float = 0.01  # the reference cruises this fraction below the limit
     max_acceleration_mps2: float = 0.5
@@ -491,7 +493,7 @@ class SafetySupervisor:
         velocity = self._reference_velocity.copy()
         acceleration = self._preview_acceleration(position, velocity, target_pos, cfg.reference_speed_mps)
         self._reference = Pose(position, rotation)
-        target_force = clamp_force_n(command.force_n, cfg.max_force_n) if force_active else 0.0
+        target_force = clamp_force_n(command.force_n, cfg.max_force_n - cfg.force_margin_n) if force_active else 0.0
         self._force_setpoint_n = limit_force_step(
             self._force_setpoint_n, target_force, cfg.max_force_rate_n_per_s * self.dt_s
         )

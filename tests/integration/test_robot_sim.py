@@ -257,11 +257,6 @@ def test_force_step_2_to_15n_stays_under_limit(thickness_m: float) -> None:
     assert forces[-1] == pytest.approx(15.0, abs=0.1)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured peak 20.017 N for a 20 N setpoint on 4 mm of tissue: mean 20.000 N with a 2 ms "
-    "(Nyquist) chatter of +-0.017 N from the sensor's one-step delay on stiff contact (limit 20 N)",
-)
 def test_setpoint_at_the_limit_never_exceeds_it() -> None:
     with RobotSim(RigConfig(), FlatTissue(0.004)) as sim:
         peak = 0.0
@@ -457,10 +452,6 @@ def test_patient_force_rms_at_20mm_s(lean_patient: tuple[Any, GriddedTissue]) ->
 
 
 @pytest.mark.skipif(not HAVE_PATIENT, reason="simrig.patient not available")
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured 0.54-0.56 N RMS at 40 mm/s on the BMI-21 patient (target 0.3 N; 0.16 N at 20 mm/s)",
-)
 def test_patient_force_rms_at_40mm_s(lean_patient: tuple[Any, GriddedTissue]) -> None:
     _, surface = lean_patient
     trace = sweep(surface, 0.040, 10.0, 0.20)
