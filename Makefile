@@ -31,6 +31,7 @@ bench: setup
 	$(PY) benchmarks/bench_mcap_writer.py
 	$(PY) benchmarks/bench_us_emulator.py
 	$(PY) benchmarks/bench_rig_physics.py
+	$(PY) benchmarks/bench_rig_realtime.py
 
 clean:
 	rm -rf $(VENV)
