@@ -8,6 +8,7 @@ publishing all run on the main thread, in the order the stamp merge releases mes
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import json
 import logging
@@ -315,35 +316,41 @@ class Node:
             sub.undeclare()
 
 
-def _die_with_parent() -> None:
-    """Ask Linux to SIGTERM us when the launcher dies, so no operator outlives it."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sonoflow.node")
+def process_parser(prog: str) -> argparse.ArgumentParser:
+    """The arguments every runtime process (node, recorder) takes from the launcher or compose."""
+    parser = argparse.ArgumentParser(prog=prog)
     parser.add_argument("flow")
-    parser.add_argument("--operator", required=True)
     parser.add_argument("--connect", required=True)
     parser.add_argument("--seed", type=int)
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--parent-pid", type=int)
+    return parser
+
+
+def prepare_process(args: argparse.Namespace) -> bool:
+    """Logging, death with the launcher, allocator; False when the launcher is already gone."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
+    if args.parent_pid:
+        # Ask Linux to SIGTERM us when the launcher dies, so no process outlives it.
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        if os.getppid() != args.parent_pid:
+            return False
+    tune_allocator()
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = process_parser("python -m sonoflow.node")
+    parser.add_argument("--operator", required=True)
     parser.add_argument("--instance", type=int, default=0)
     start = parser.add_mutually_exclusive_group()
     start.add_argument("--no-wait", action="store_true", help="start at once (a restarted operator)")
     start.add_argument("--barrier", action="store_true",
                        help="start when every operator of the flow is up (no launcher, e.g. compose)")
-    parser.add_argument("--parent-pid", type=int)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
-    if args.parent_pid:
-        _die_with_parent()
-        if os.getppid() != args.parent_pid:
-            return EXIT_FAILED
-    tune_allocator()
+    if not prepare_process(args):
+        return EXIT_FAILED
     stop_event = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: stop_event.set())

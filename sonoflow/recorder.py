@@ -8,7 +8,6 @@ tell the recorder when every stream is complete so it can close without losing a
 
 from __future__ import annotations
 
-import argparse
 import importlib.metadata
 import json
 import logging
@@ -28,6 +27,7 @@ from sonoflow.errors import SonoflowError
 from sonoflow.flow import Flow, load_flow
 from sonoflow.mcapio import RecordingWriter
 from sonoflow.messages import message_class, msgdef, stamp_ns_from_cdr
+from sonoflow.node import prepare_process, process_parser
 from sonoflow.transport import (
     RECORDER_ID,
     GapCounter,
@@ -36,7 +36,6 @@ from sonoflow.transport import (
     msgtype_from_encoding,
     open_client,
     status_key,
-    tune_allocator,
     unpack_attachment,
 )
 
@@ -207,20 +206,11 @@ class Recorder:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sonoflow.recorder")
-    parser.add_argument("flow")
-    parser.add_argument("--connect", required=True)
+    parser = process_parser("python -m sonoflow.recorder")
     parser.add_argument("--out", required=True)
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--set", dest="overrides", action="append", default=[])
-    parser.add_argument("--parent-pid", type=int)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
-    if args.parent_pid:
-        from sonoflow.node import _die_with_parent
-
-        _die_with_parent()
-    tune_allocator()
+    if not prepare_process(args):
+        return 1
     flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides)
     session = open_client(args.connect)
     chunk_size = flow.record.chunk_size if flow.record else None

@@ -74,11 +74,8 @@ class RobotRig(Operator):
         stamp_ns = stamp_ns_of(msg) or 0
         if port == "command":
             target = pose_from_msg(msg.target)
-            refusal = self.sim.submit_command(
-                Command.make(stamp_ns, target.position_m, target.quat_xyzw, msg.force_n)
-            )
-            if refusal is not None:
-                yield "status", self._status(stamp_ns, event="refused", reason=f"{refusal.code}: {refusal.reason}")
+            # A refusal comes back as a safety event, published on the status key with the next tick.
+            self.sim.submit_command(Command.make(stamp_ns, target.position_m, target.quat_xyzw, msg.force_n))
             return
         steps = (stamp_ns - self.sim.sim_time_ns) // self.sim.step_ns
         if steps > 0:

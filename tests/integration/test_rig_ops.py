@@ -1,0 +1,42 @@
+"""The rig's operators through the harness: what a planner or a bridge sees on their keys."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from simrig.controller import Pose, quat_to_matrix
+from simrig.ops.common import pose_msg
+from simrig.ops.robot_rig import RobotRig
+from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW
+from sonoflow.harness import run_operator
+from sonoflow.messages import ProbeCommand
+
+TICK_NS = 10_000_000
+
+
+def command(stamp_ns: int, y_m: float, force_n: float) -> Any:
+    target = pose_msg(Pose(np.array([0.0, y_m, 0.0]), quat_to_matrix(TRANSVERSE_QUAT_XYZW)), stamp_ns=stamp_ns)
+    return ProbeCommand(header=target.header, target=target.pose, force_n=force_n)
+
+
+def test_bad_commands_are_refused_on_the_status_key_and_the_robot_holds() -> None:
+    commands = [command(i * TICK_NS, 0.0, min(10.0, i * 0.2)) for i in range(150)]
+    nan = command(150 * TICK_NS, 0.0, 10.0)
+    nan.target.position.y = math.nan
+    over = command(151 * TICK_NS, 0.0, 35.0)
+    commands += [nan, over] + [command(i * TICK_NS, 0.0, 10.0) for i in range(152, 200)]
+    out = run_operator(RobotRig, [("command", c) for c in commands], timers={"tick": TICK_NS}, seed=3,
+                       config={"max_force_n": 20.0})
+    refused = [m for port, m in out if port == "status" and m.event == "refused"]
+    assert len(refused) == 2
+    assert "non-finite value in command" in refused[0].reason
+    assert "force setpoint 35.0 N over the limit 20.0 N" in refused[1].reason
+    forces = np.array([m.wrench.force.z for port, m in out if port == "wrench"])
+    assert forces.max() < 20.0
+    assert abs(forces[-20:].mean() - 10.0) < 0.3  # still pressing at 10 N after the refusals
+    poses = [m.pose.position for port, m in out if port == "probe_pose"]
+    assert all(math.isfinite(p.y) and abs(p.y) < 0.002 for p in poses)
+    assert sum(port == "ground_truth" for port, _ in out) == 1
