@@ -70,6 +70,9 @@ class Inbox:
         self.cond = threading.Condition()
         self.ports: dict[str, PortQueue] = {}
         self.control: deque[str] = deque()
+        self.handler: Callable[[str, bytes, bytes | None], None] | None = None
+        """Set while an operator without timers runs: samples are handled on Zenoh's thread, under
+        ``cond``, instead of waking the main thread (that hand-off cost ~100 us per hop)."""
 
     def add_port(self, port: str, key: str, maxlen: int) -> None:
         self.ports[port] = PortQueue(key=key, maxlen=maxlen)
@@ -78,6 +81,10 @@ class Inbox:
         attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
         payload = sample.payload.to_bytes()
         with self.cond:
+            if self.handler is not None:
+                self.handler(port, payload, attachment)
+                self.cond.notify()
+                return
             queue = self.ports[port]
             if len(queue.items) >= queue.maxlen:
                 queue.items.popleft()
@@ -258,6 +265,50 @@ class Node:
 
     def run(self, stop_event: threading.Event) -> None:
         self.state = "running"
+        if self.timers.periods_ns:
+            self._run_with_timers(stop_event)
+        else:
+            self._run_inline(stop_event)
+        self.state = "stopping"
+        self._publish(self.host.stop())
+        for pub in self.publishers.values():
+            pub.end()
+        self.state = "done"
+        self.publish_status(force=True)
+
+    def _run_inline(self, stop_event: threading.Event) -> None:
+        """Data inputs only: handle each sample on the thread that received it, in order."""
+        failure: list[BaseException] = []
+
+        def handle(port: str, payload: bytes, raw_att: bytes | None) -> None:
+            if failure or self.host.finished:
+                return
+            try:
+                self._on_raw(port, payload, raw_att)
+            except Exception as exc:  # raised again on the main thread, which reports and exits
+                failure.append(exc)
+
+        cond = self.inbox.cond
+        with cond:
+            data = [(port, *item) for port, q in self.inbox.ports.items() for item in q.items]
+            for q in self.inbox.ports.values():
+                q.items.clear()
+            for port, payload, raw_att in data:  # what came between setup and the start signal
+                self._on_raw(port, payload, raw_att)
+            self.inbox.handler = handle
+            try:
+                while not (self.host.finished or failure):
+                    if stop_event.is_set() or "stop" in self.inbox.control:
+                        self.host.ctx.finish()
+                        break
+                    cond.wait(STATUS_PERIOD_S)
+                    self.publish_status()
+            finally:
+                self.inbox.handler = None
+        if failure:
+            raise failure[0]
+
+    def _run_with_timers(self, stop_event: threading.Event) -> None:
         self.timers.start()
         while not self.host.finished:
             if stop_event.is_set():
@@ -277,12 +328,6 @@ class Node:
             for port, payload, raw_att in data:
                 self._on_raw(port, payload, raw_att)
             self.publish_status()
-        self.state = "stopping"
-        self._publish(self.host.stop())
-        for pub in self.publishers.values():
-            pub.end()
-        self.state = "done"
-        self.publish_status(force=True)
 
     def _on_raw(self, port: str, payload: bytes, raw_att: bytes | None) -> None:
         key = self.inbox.ports[port].key
