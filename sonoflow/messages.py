@@ -51,6 +51,7 @@ Quaternion: Any = _T["geometry_msgs/msg/Quaternion"]
 Vector3: Any = _T["geometry_msgs/msg/Vector3"]
 Pose: Any = _T["geometry_msgs/msg/Pose"]
 Wrench: Any = _T["geometry_msgs/msg/Wrench"]
+Clock: Any = _T["rosgraph_msgs/msg/Clock"]
 
 
 def msgtype_of(obj: Any) -> str:

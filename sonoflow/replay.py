@@ -19,7 +19,7 @@ from sonoflow.flow import Flow
 from sonoflow.harness import timer_ticks
 from sonoflow.host import OperatorHost, Output
 from sonoflow.mcapio import RecordedMessage, Recording, RecordingWriter, read_recording
-from sonoflow.messages import decode, encode, msgdef, stamp_ns_of
+from sonoflow.messages import decode, encode, has_header, msgdef, stamp_ns_of
 
 
 @dataclass(frozen=True)
@@ -98,8 +98,9 @@ def replay(
     for op in through:
         for port, inp in flow.operators[op].inputs.items():
             if inp.kind == "timer" and inp.period_ns:
-                if until_ns is None:  # ticks cover the recorded span, as they did live
-                    until_ns = max((m.publish_time_ns for m in rec.messages()), default=0)
+                if until_ns is None:  # ticks cover the recorded span of stamps, as they did live
+                    stamped = [k for k, t in rec.channels.items() if has_header(t)]
+                    until_ns = max((m.publish_time_ns for m in rec.messages(keys=stamped)), default=0)
                 tag = f"{op}\x00{port}"
                 timer_owner[tag] = op
                 timers.append(timer_ticks(tag, inp.period_ns, until_ns))
@@ -142,8 +143,11 @@ def replay(
                         pending.append((dst, routes[dst].host.push(dst_port, msg)))
 
     def recorded() -> Iterator[tuple[int, int, str, Any]]:
+        stamp_ns = 0  # a headerless message's publish_time is its log time: keep it where it was
         for m in rec.messages():
-            yield m.publish_time_ns, 1, "", m
+            if has_header(m.msgtype):
+                stamp_ns = m.publish_time_ns
+            yield stamp_ns, 1, "", m
 
     events = heapq.merge(recorded(), *timers, key=lambda e: (e[0], e[1])) if timers else recorded()
     for _stamp, is_data, tag, item in events:

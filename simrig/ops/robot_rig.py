@@ -1,7 +1,8 @@
 """The simulated robot as an operator: iiwa + FT sensor + patient skin, stepped on its tick stamps.
 
-Sim time is the tick stamp: on each tick the physics advances to it and the robot publishes joint
-states, the probe pose in the patient frame, the wrench in the probe frame and its safety status.
+Sim time is the tick stamp: on each tick the physics advances to it and the robot publishes the
+simulation clock, joint states, the probe pose in the patient frame, the wrench in the probe frame
+and its safety status.
 Commands are merged in stamp order with the ticks, so a run is a function of the flow and seed.
 """
 
@@ -16,6 +17,7 @@ from simrig.safety import ProbeCommand as Command
 from simrig.safety import SafetyConfig
 from simrig.tissue_contact import GriddedTissue
 from sonoflow.messages import (
+    Clock,
     GroundTruth,
     JointState,
     PoseStamped,
@@ -27,6 +29,7 @@ from sonoflow.messages import (
     WrenchStamped,
     header,
     stamp_ns_of,
+    time_from_ns,
 )
 from sonoflow.operator import Context, Operator, Yields
 
@@ -52,6 +55,7 @@ class RobotRig(Operator):
         "wrench": WrenchStamped,
         "status": RigStatus,
         "ground_truth": GroundTruth,
+        "clock": Clock,
     }
 
     def setup(self, ctx: Context) -> None:
@@ -83,6 +87,7 @@ class RobotRig(Operator):
         if not self._published_truth:
             self._published_truth = True
             yield "ground_truth", ground_truth_msg(self.patient, stamp_ns=stamp_ns)
+        yield "clock", Clock(clock=time_from_ns(self.sim.sim_time_ns))
         joints = self.sim.joint_state()
         yield "joint_states", JointState(
             header=header(stamp_ns, "iiwa_base"), name=JOINT_NAMES,

@@ -36,6 +36,10 @@ def test_the_sweep_records_frames_forces_and_ground_truth(sweep: Path) -> None:
     labels = messages(sweep, "rig/us/label")
     truth = json.loads(messages(sweep, "rig/robot/ground_truth")[0].json)
     assert len(wrenches) == len(commands)  # one robot tick per planner tick
+    clock = messages(sweep, "rig/robot/clock")
+    assert [c.clock.sec * 10**9 + c.clock.nanosec for c in clock] == [
+        w.header.stamp.sec * 10**9 + w.header.stamp.nanosec for w in wrenches
+    ]
     assert len(images) == len(labels) == len(messages(sweep, "rig/us/image_info")) > 60
     assert array_from_image(images[0]).shape == (512, 256)
     setpoint_n = commands[-1].force_n
