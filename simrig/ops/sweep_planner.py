@@ -1,16 +1,24 @@
-"""The default scan: from the sacrum up the spine, transverse, at constant speed and force (seed 6.2.3)."""
+"""The default scan: from the sacrum up the spine at constant speed and force (seed 6.2.3), transverse
+or paramedian sagittal."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from simrig.controller import Pose, quat_to_matrix
+from simrig.controller import Pose, matrix_to_quat, quat_to_matrix
 from simrig.ops.common import SubjectConfig, pose_msg
 from simrig.sweep import SweepConfig, default_force_n, sweep_setpoint
+from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW
 from sonoflow.messages import ProbeCommand, Tick, stamp_ns_of
 from sonoflow.operator import Context, Operator, Yields
+
+SAGITTAL_ROTATION = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+"""patient_from_probe for a paramedian-sagittal view: array along the spine, beam into the back.
+The face is not tilted to follow the skin's slope along the spine, so on a curved back one end of
+the 38 mm array can lift off (black columns)."""
 
 
 class SweepPlanner(Operator):
@@ -23,6 +31,8 @@ class SweepPlanner(Operator):
         length_mm: float = Field(200.0, gt=0)
         force_n: float | None = Field(default=None, gt=0, description="None: 10 N below BMI 23, 15 N above")
         hold_s: float = Field(0.5, ge=0, description="keep commanding the end pose this long")
+        orientation: Literal["transverse", "paramedian_sagittal"] = "transverse"
+        lateral_offset_mm: float = Field(15.0, ge=0, le=40, description="paramedian: off the midline")
 
     inputs = {"tick": Tick}
     outputs = {"command": ProbeCommand}
@@ -31,7 +41,14 @@ class SweepPlanner(Operator):
         cfg = ctx.config
         self.patient = cfg.subject.build(ctx.seed)
         force_n = cfg.force_n if cfg.force_n is not None else default_force_n(self.patient.params.bmi)
-        self.sweep = SweepConfig(speed_mps=cfg.speed_mm_s / 1000, length_m=cfg.length_mm / 1000, force_n=force_n)
+        sagittal = cfg.orientation == "paramedian_sagittal"
+        self.sweep = SweepConfig(
+            speed_mps=cfg.speed_mm_s / 1000,
+            length_m=cfg.length_mm / 1000,
+            force_n=force_n,
+            start_patient_xy_m=(cfg.lateral_offset_mm / 1000 if sagittal else 0.0, 0.0),
+            quat_patient_xyzw=tuple(matrix_to_quat(SAGITTAL_ROTATION)) if sagittal else TRANSVERSE_QUAT_XYZW,
+        )
         self._done_ns: int | None = None
 
     def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:

@@ -10,6 +10,7 @@ import numpy as np
 from simrig.controller import Pose, quat_to_matrix
 from simrig.ops.common import pose_msg
 from simrig.ops.robot_rig import RobotRig
+from simrig.ops.sweep_planner import SweepPlanner
 from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW
 from sonoflow.harness import run_operator
 from sonoflow.messages import ProbeCommand
@@ -40,3 +41,15 @@ def test_bad_commands_are_refused_on_the_status_key_and_the_robot_holds() -> Non
     poses = [m.pose.position for port, m in out if port == "probe_pose"]
     assert all(math.isfinite(p.y) and abs(p.y) < 0.002 for p in poses)
     assert sum(port == "ground_truth" for port, _ in out) == 1
+
+
+def test_a_paramedian_sagittal_sweep_holds_its_force_off_the_midline() -> None:
+    sweep = {"length_mm": 20, "speed_mm_s": 20, "orientation": "paramedian_sagittal", "force_n": 10.0}
+    commands = run_operator(SweepPlanner, config=sweep, timers={"tick": TICK_NS}, seed=3)
+    out = run_operator(RobotRig, [("command", c) for _, c in commands], timers={"tick": TICK_NS}, seed=3)
+    forces = np.array([m.wrench.force.z for port, m in out if port == "wrench"])
+    assert abs(forces[150:].mean() - 10.0) < 0.1 and forces.max() < 20.0
+    last = [m.pose for port, m in out if port == "probe_pose"][-1]
+    assert abs(last.position.x - 0.015) < 0.002 and abs(last.position.y - 0.020) < 0.002
+    along_spine = quat_to_matrix([last.orientation.x, last.orientation.y, last.orientation.z, last.orientation.w])
+    assert along_spine[1, 0] > 0.9  # the array (probe x) points cranially (measured 0.97: ~13 deg of tilt)
