@@ -340,7 +340,7 @@ def speckle_field(
     x_m: Float32Array,
     y_m: Float32Array,
     z_m: Float32Array,
-    labels: LabelArray,
+    labels: LabelArray | NDArray[np.intp],
     tissues: tuple[Tissue, ...],
     seed: int,
     probe: ProbeGeometry,
@@ -354,19 +354,21 @@ def speckle_field(
     tab = _tables(tissues, probe)
     # Truncation of a positive number is floor: shift by 2**16 cells (6.5 m) first.
     offset = np.float32(65536.0)
-    li = labels.astype(np.intp)  # small-table lookups are several times faster with intp
+    # Small-table lookups are several times faster with intp (np.take faster than indexing).
+    li = labels if labels.dtype == np.intp else labels.astype(np.intp)
 
     def per_label(values: Float32Array, uniform: bool) -> Float32Array | np.float32:
         # A constant when every tissue shares the value (the common case): no lookup.
-        return values[0] if uniform else values[li]
+        return values[0] if uniform else np.take(values, li)
 
     ix = (x_m * per_label(tab.inv_cell[0], tab.uniform_cell[0]) + offset).astype(np.int32).view(np.uint32)
     iy = (y_m * per_label(tab.inv_cell[1], tab.uniform_cell[1]) + offset).astype(np.int32).view(np.uint32)
     iz = (z_m * per_label(tab.inv_cell[2], tab.uniform_cell[2]) + offset).astype(np.int32).view(np.uint32)
     h = _hash32(ix, iy, iz, seed)
-    values = _speckle_table(seed)[h >> np.uint32(32 - _TABLE_BITS)]
-    occupied = (h & np.uint32(0xFFFF)) < tab.occupancy_u16[li]
-    amp = tab.strength[li] * occupied
+    values = np.take(_speckle_table(seed), h >> np.uint32(32 - _TABLE_BITS))
+    occupied = (h & np.uint32(0xFFFF)) < np.take(tab.occupancy_u16, li)
+    amp = np.take(tab.strength, li)
+    amp *= occupied
     if tab.fascicle_sigma.any():
         # Fibre bundles: a brightness per cell across the fibres, the same along them.  The
         # fibres run cranio-caudally with a slight slope and waviness; the cells are laid like
@@ -387,11 +389,12 @@ def speckle_field(
         fz = wave.astype(np.int32).view(np.uint32)
         fx = column.astype(np.int32).view(np.uint32)
         hf = _hash32(fx, np.uint32(0), fz, seed ^ 0x5A5A5A5A)
-        brightness = _fascicle_table(seed)[hf >> np.uint32(24)]
-        brightness *= tab.fascicle_sigma[li]
+        brightness = np.take(_fascicle_table(seed), hf >> np.uint32(24))
+        brightness *= np.take(tab.fascicle_sigma, li)
         brightness += np.float32(1.0)
         amp *= brightness
-    return np.asarray(values * amp, dtype=np.complex64)
+    values *= amp
+    return values
 
 
 @lru_cache(maxsize=16)
@@ -618,20 +621,23 @@ def _display_block(
 
     # Time of flight: display position (in samples) of each physical sample; display sample
     # i shows the last physical sample that arrives no later than i.
-    slow = tab.slowness[lab_r.astype(np.intp)]
+    lab_ri = lab_r.astype(np.intp)
+    slow = np.take(tab.slowness, lab_ri)
     v = np.cumsum(slow, axis=1) - slow
     b = np.ceil(v - 1e-9).astype(np.int64)
     bins = np.minimum(b, n_samples) + (np.arange(n_lines, dtype=np.int64) * (n_samples + 1))[:, None]
     counts = np.bincount(bins.ravel(), minlength=n_lines * (n_samples + 1)).reshape(n_lines, n_samples + 1)
     idx = np.cumsum(counts[:, :n_samples], axis=1) - 1
-    labels = _take(lab_r, idx)
+    labels_i = _take(lab_ri, idx)
+    labels = labels_i.astype(np.int8)
 
     # Exact physical depth of each display sample, back to undeformed tissue coordinates.
-    frac = (np.arange(n_samples)[None, :] - _take(v, idx)) * tab.speed_ratio[labels.astype(np.intp)]
+    frac = np.subtract(np.arange(n_samples)[None, :], _take(v, idx))
+    frac *= np.take(tab.speed_ratio, labels_i)
     t_phys = ((idx + frac) * du).astype(np.float32) - gel32
     s = _compress(t_phys, sup32, ind32)
     x, y, z = _points(origins, dirs, gap[:, None] + s)
-    speckle = speckle_field(x, y, z, labels, medium.tissues, medium.speckle_seed, probe)
+    speckle = speckle_field(x, y, z, labels_i, medium.tissues, medium.speckle_seed, probe)
     speckle[t_phys < 0.0] = 0.0
     return labels, speckle
 
@@ -698,9 +704,9 @@ def _echo_block(
     pair[:, 1:] = labels[:, :-1]
     pair *= len(tissues)
     pair += labels
-    rho = tab.pair_rho[pair]
-    tau = tab.pair_log_t[pair]
-    att = tab.atten_np[labels]
+    rho = np.take(tab.pair_rho, pair)
+    tau = np.take(tab.pair_log_t, pair)
+    att = np.take(tab.atten_np, labels)
     # Loss to reach sample i: attenuation of the samples above, transmission of the
     # interfaces above (the interface at i itself only for what lies behind it).
     step = tau - att
@@ -708,11 +714,12 @@ def _echo_block(
     spec_loss -= step
     np.exp(spec_loss, out=spec_loss)
 
-    spec = rho * spec_loss
+    spec = rho
+    spec *= spec_loss
     hit = np.flatnonzero(first >= 0)
     spec[hit, first[hit]] *= weights[hit]
     _, _, _, diffuse_norm = _psf(probe)
-    scale = tab.pair_t[pair]
+    scale = np.take(tab.pair_t, pair)
     scale *= spec_loss
     scale *= np.float32(SCATTER_AMPLITUDE) * diffuse_norm[None, :]
     echo = np.multiply(speckle, scale, out=np.empty_like(speckle))
@@ -841,8 +848,23 @@ def log_compress(env: Float32Array, probe: ProbeGeometry) -> NDArray[np.uint8]:
 def _electronic_noise(rng: np.random.Generator | None, shape: tuple[int, int], level: float) -> ComplexArray | None:
     if rng is None or level <= 0.0:
         return None
-    draw = rng.standard_normal((2, *shape), dtype=np.float32)
-    return np.asarray((draw[0] + 1j * draw[1]) * np.float32(level / math.sqrt(2.0)), dtype=np.complex64)
+    # Circular complex Gaussian by Box-Muller (exact, and about twice as fast as two ziggurat
+    # draws here): radius sqrt(-2 ln u) at a uniform phase; per component variance level^2 / 2.
+    u = rng.random((2, *shape), dtype=np.float32)
+    radius = np.log1p(np.negative(u[0], out=u[0]), out=u[0])
+    radius *= np.float32(-level * level)  # (level / sqrt 2)^2 * -2 ln(1 - u)
+    np.sqrt(radius, out=radius)
+    phase = u[1]
+    phase *= np.float32(2.0 * math.pi)
+    out = np.empty(shape, dtype=np.complex64)
+    parts = out.view(np.float32).reshape(*shape, 2)
+    part = np.cos(phase)
+    part *= radius
+    parts[..., 0] = part
+    np.sin(phase, out=part)
+    part *= radius
+    parts[..., 1] = part
+    return out
 
 
 # --------------------------------------------------------------------------- frames
@@ -918,7 +940,10 @@ def render_frame(
     iq = apply_psf(echo_amplitudes(props, medium.tissues, probe), probe)
     noise = _electronic_noise(noise_rng, iq.shape, NOISE_LEVEL)
     if noise is not None:
-        iq[props.coupled] += noise[props.coupled]
+        if props.coupled.all():
+            iq += noise
+        else:
+            iq[props.coupled] += noise[props.coupled]
     env = envelope(iq) * time_gain(probe)[None, :]
     return _assemble(medium, world_from_probe, probe, props, log_compress(env, probe))
 
