@@ -140,7 +140,7 @@ def _until_interrupted(done: threading.Event, seconds: float | None) -> None:
 
 def cmd_echo(args: argparse.Namespace) -> int:
     from sonoflow.messages import decode
-    from sonoflow.transport import msgtype_from_encoding, unpack_attachment
+    from sonoflow.transport import msgtype_from_encoding, raw_attachment, unpack_attachment
 
     session = _session_for(args.key, args.connect)
     done = threading.Event()
@@ -154,7 +154,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
                 show(sample)
 
     def show(sample: Any) -> None:
-        att = unpack_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        att = unpack_attachment(raw_attachment(sample))
         if att is not None and att.end_of_stream:
             print(f"--- {sample.key_expr}: end of stream after {att.sequence} messages", flush=True)
             return
@@ -179,7 +179,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
 
 
 def cmd_hz(args: argparse.Namespace) -> int:
-    from sonoflow.transport import GapCounter, unpack_attachment
+    from sonoflow.transport import GapCounter, raw_attachment, unpack_attachment
 
     session = _session_for(args.key, args.connect)
     arrivals: dict[str, list[int]] = {}
@@ -188,7 +188,7 @@ def cmd_hz(args: argparse.Namespace) -> int:
 
     def on_sample(sample: Any) -> None:
         now = time.monotonic_ns()
-        att = unpack_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        att = unpack_attachment(raw_attachment(sample))
         with lock:
             if att is not None:
                 gaps.observe(str(sample.key_expr), att)

@@ -59,9 +59,6 @@ class StampMerge:
     def ended(self, ports: Sequence[str]) -> bool:
         return self._ended >= set(ports)
 
-    def pending(self) -> int:
-        return len(self._bypass) + sum(len(q) for q in self._queues.values())
-
     def pop_ready(self) -> Iterator[tuple[str, Any]]:
         while True:
             while self._bypass:

@@ -37,6 +37,7 @@ from sonoflow.transport import (
     alive_key,
     control_key,
     open_client,
+    raw_attachment,
     status_key,
     tune_allocator,
     unpack_attachment,
@@ -78,7 +79,7 @@ class Inbox:
         self.ports[port] = PortQueue(key=key, maxlen=maxlen)
 
     def on_sample(self, port: str, sample: zenoh.Sample) -> None:
-        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+        attachment = raw_attachment(sample)
         payload = sample.payload.to_bytes()
         with self.cond:
             if self.handler is not None:
@@ -106,13 +107,18 @@ class Inbox:
             self.control.clear()
         return control
 
+    def drain_data(self) -> list[tuple[str, bytes, bytes | None]]:
+        """Everything queued, per port in arrival order; the caller holds ``cond``."""
+        data = [(port, *item) for port, q in self.ports.items() for item in q.items]
+        for q in self.ports.values():
+            q.items.clear()
+        return data
+
     def take(self, timeout_s: float) -> tuple[list[tuple[str, bytes, bytes | None]], list[str]]:
         with self.cond:
             if not self.control and not any(q.items for q in self.ports.values()):
                 self.cond.wait(timeout_s)
-            data = [(port, *item) for port, q in self.ports.items() for item in q.items]
-            for q in self.ports.values():
-                q.items.clear()
+            data = self.drain_data()
             control = list(self.control)
             self.control.clear()
         return data, control
@@ -290,10 +296,7 @@ class Node:
 
         cond = self.inbox.cond
         with cond:
-            data = [(port, *item) for port, q in self.inbox.ports.items() for item in q.items]
-            for q in self.inbox.ports.values():
-                q.items.clear()
-            for port, payload, raw_att in data:  # what came between setup and the start signal
+            for port, payload, raw_att in self.inbox.drain_data():  # what came before the start signal
                 self._on_raw(port, payload, raw_att)
             self.inbox.handler = handle
             try:

@@ -8,7 +8,6 @@ replay through it reproduce the live run byte for byte.
 from __future__ import annotations
 
 import hashlib
-import importlib
 import logging
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -16,8 +15,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
-
-from sonoflow.errors import OperatorError
 
 Emitted = Iterable[tuple[str, Any]] | None
 """What ``on_input``/``on_stop`` return: ``(output_port, message)`` pairs, or None."""
@@ -68,20 +65,3 @@ class Operator:
     def on_stop(self, ctx: Context) -> Emitted:
         """Flush: called once, after the inputs ended or the operator finished."""
         return None
-
-
-def load_operator_class(target: str) -> type[Operator]:
-    """Import ``package.module:ClassName`` and check that it is an Operator."""
-    module_name, sep, attr = target.partition(":")
-    if not sep or not module_name or not attr:
-        raise OperatorError(f"operator target {target!r} must look like 'package.module:ClassName'")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        raise OperatorError(f"cannot import module {module_name!r} for {target!r}: {exc}") from exc
-    cls = getattr(module, attr, None)
-    if cls is None:
-        raise OperatorError(f"module {module_name!r} has no attribute {attr!r}")
-    if not (isinstance(cls, type) and issubclass(cls, Operator)):
-        raise OperatorError(f"{target!r} is not a sonoflow.operator.Operator subclass")
-    return cls

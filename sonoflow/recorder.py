@@ -35,6 +35,7 @@ from sonoflow.transport import (
     control_key,
     msgtype_from_encoding,
     open_client,
+    raw_attachment,
     status_key,
     unpack_attachment,
 )
@@ -112,9 +113,9 @@ class Recorder:
         self._token = session.liveliness().declare_token(alive_key(flow.namespace, RECORDER_ID))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
         self.samples.put(
-            (str(sample.key_expr), sample.payload.to_bytes(), attachment, str(sample.encoding), time.time_ns())
+            (str(sample.key_expr), sample.payload.to_bytes(), raw_attachment(sample), str(sample.encoding),
+             time.time_ns())
         )
 
     def _on_status(self, sample: zenoh.Sample) -> None:

@@ -121,6 +121,10 @@ class Attachment:
         return bool(self.flags & FLAG_END_OF_STREAM)
 
 
+def raw_attachment(sample: zenoh.Sample) -> bytes | None:
+    return sample.attachment.to_bytes() if sample.attachment is not None else None
+
+
 def pack_attachment(sequence: int, *, instance: int = 0, flags: int = 0) -> bytes:
     return ATTACHMENT.pack(ATTACHMENT_MAGIC, ATTACHMENT_VERSION, flags, instance, sequence)
 
