@@ -7,8 +7,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from sonoflow.messages import Sample
-from sonoflow.operator import Context, Operator, Yields
+from sonoflow.messages import Sample, header
+from sonoflow.operator import Context, Operator, Source, SourceIO, Yields
 
 
 class InjectedFault(RuntimeError):
@@ -38,3 +38,27 @@ class FaultyPassThrough(Operator):
         if ctx.config.fail_in == "message" and self._seen > ctx.config.after_messages:
             raise InjectedFault(f"message {self._seen} makes {ctx.operator_id!r} fail as configured")
         yield "signal", msg
+
+
+class CountingSource(Source):
+    """A device stand-in: emits ``count`` samples from its own thread, ``period_s`` apart, stamped on
+    receipt; then returns (the device ran out), raises, or waits for the stop, as configured."""
+
+    class Config(BaseModel):
+        model_config = ConfigDict(frozen=True, extra="forbid")
+        count: int = Field(20, ge=0)
+        period_s: float = Field(0.005, ge=0)
+        then: Literal["end", "fail", "wait"] = "end"
+
+    outputs = {"signal": Sample}
+
+    def run_source(self, ctx: Context, io: SourceIO) -> None:
+        cfg = ctx.config
+        for index in range(cfg.count):
+            if io.wait(cfg.period_s):
+                return
+            io.emit("signal", Sample(header=header(io.receive_stamp_ns(), "device"), value=float(index)))
+        if cfg.then == "fail":
+            raise InjectedFault(f"device of {ctx.operator_id!r} fails after {cfg.count} samples as configured")
+        while cfg.then == "wait" and not io.wait(0.05):
+            pass

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import threading
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 from pydantic import BaseModel
 
-from sonoflow.host import OperatorHost, Output
+from sonoflow.host import OperatorHost, Output, SourceRunner
 from sonoflow.messages import Tick, header, stamp_ns_of
 from sonoflow.operator import Operator
 
@@ -90,3 +91,37 @@ def run_operator(
     host = OperatorHost(cls, operator_id=operator_id, config=config, seed=seed, wired_inputs=wired,
                         timer_inputs=list(timers or {}))
     return run_host(host, pairs, timers=timers, until_ns=until_ns)
+
+
+def run_source(
+    cls: type[Operator],
+    *,
+    config: BaseModel | Mapping[str, Any] | None = None,
+    seed: int = 0,
+    operator_id: str = "op",
+    max_outputs: int | None = None,
+    timeout_s: float = 10.0,
+) -> list[Output]:
+    """Run a source's device thread until it returns, has emitted ``max_outputs`` messages or
+    ``timeout_s`` passed; return what it emitted. What ``run_source`` raised is raised here."""
+    host = OperatorHost(cls, operator_id=operator_id, config=config, seed=seed, wired_inputs=[])
+    host.setup()
+    out: list[Output] = []
+    lock = threading.Lock()
+    done = threading.Event()
+
+    def collect(outputs: list[Output]) -> None:
+        with lock:
+            out.extend(outputs)
+            if max_outputs is not None and len(out) >= max_outputs:
+                done.set()
+
+    runner = SourceRunner(host, collect, on_end=done.set)
+    runner.start()
+    done.wait(timeout_s)
+    runner.stop()
+    if runner.error is not None:
+        raise runner.error
+    with lock:
+        out.extend(host.stop())
+        return list(out)

@@ -7,15 +7,17 @@ which is why a replay reproduces a live run: only the source of the messages dif
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from collections import deque
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 from pydantic import BaseModel
 
 from sonoflow.errors import OperatorError
 from sonoflow.messages import msgtype_of, stamp_ns_of
-from sonoflow.operator import Context, Emitted, Operator, derive_rng
+from sonoflow.operator import Context, Emitted, Operator, Source, derive_rng
 
 Output = tuple[str, Any]
 
@@ -140,6 +142,10 @@ class OperatorHost:
         self._merge.advance(port, watermark_ns)
         return self._drain()
 
+    def from_source(self, port: str, msg: Any) -> list[Output]:
+        """Check one message a source's device thread emitted."""
+        return [] if self.ctx.finished else self._collect([(port, msg)])
+
     def end_input(self, port: str) -> list[Output]:
         self._merge.end(port)
         return self._drain()
@@ -185,3 +191,61 @@ class OperatorHost:
                 )
         self.emitted += len(out)
         return out
+
+
+class SourceRunner:
+    """Runs a source operator's ``run_source`` on its own thread and hands each emitted message,
+    checked, to ``publish`` (which must be safe to call from that thread).
+
+    ``on_end`` is called once from the thread when ``run_source`` returns or raises; ``error`` then
+    holds what it raised.
+    """
+
+    def __init__(self, host: OperatorHost, publish: Callable[[list[Output]], None],
+                 on_end: Callable[[], None] = lambda: None) -> None:
+        if not isinstance(host.operator, Source):
+            raise OperatorError(f"operator {host.operator_id!r} is not a Source")
+        self.host = host
+        self._publish = publish
+        self._on_end = on_end
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, name=f"source-{host.operator_id}", daemon=True)
+
+    # SourceIO
+    def emit(self, port: str, msg: Any) -> None:
+        self._publish(self.host.from_source(port, msg))
+
+    def stopping(self) -> bool:
+        return self._stop.is_set() or self.host.ctx.finished
+
+    def wait(self, seconds: float) -> bool:
+        return self._stop.wait(seconds) or self.host.ctx.finished
+
+    def receive_stamp_ns(self) -> int:
+        return time.time_ns()
+
+    # lifecycle
+    def start(self) -> None:
+        self._thread.start()
+
+    def _main(self) -> None:
+        try:
+            operator = self.host.operator
+            assert isinstance(operator, Source)
+            operator.run_source(self.host.ctx, self)
+        except BaseException as exc:  # handed to the owner, which reports it and fails the operator
+            self.error = exc
+        finally:
+            self._on_end()
+
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive()
+
+    def stop(self, timeout_s: float = 5.0) -> bool:
+        """Ask the thread to return and wait for it; False if it did not within ``timeout_s``."""
+        self._stop.set()
+        if self._thread.ident is not None:
+            self._thread.join(timeout_s)
+        return not self._thread.is_alive()

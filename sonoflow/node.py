@@ -28,8 +28,9 @@ import zenoh
 from sonoflow.errors import MessageError, SonoflowError
 from sonoflow.flow import Flow, OperatorSpec, load_flow
 from sonoflow.harness import tick
-from sonoflow.host import OperatorHost, Output
+from sonoflow.host import OperatorHost, Output, SourceRunner
 from sonoflow.messages import decode
+from sonoflow.operator import Source
 from sonoflow.transport import (
     RECORDER_ID,
     GapCounter,
@@ -199,6 +200,10 @@ class Node:
         self._status_pub = session.declare_publisher(status_key(ns, spec.id))
         self._token: Any = None
         self._last_status_s = 0.0
+        self._publish_lock = threading.Lock()  # a source's device thread publishes beside the main thread
+        self.source: SourceRunner | None = None
+        if isinstance(self.host.operator, Source):
+            self.source = SourceRunner(self.host, self._publish, on_end=self._wake)
 
     def _on_sample_for(self, port: str) -> Callable[[zenoh.Sample], None]:
         return lambda sample: self.inbox.on_sample(port, sample)
@@ -269,12 +274,31 @@ class Node:
             sub.undeclare()
         raise SonoflowError(f"operator {self.spec.id!r}: peers {sorted(wanted - seen)} not up within {timeout_s:.0f} s")
 
+    def _wake(self) -> None:
+        with self.inbox.cond:
+            self.inbox.cond.notify()
+
+    def _source_ended(self) -> bool:
+        """True once a source's device thread returned; what it raised is raised here."""
+        if self.source is None or self.source.running:
+            return False
+        if self.source.error is not None:
+            raise self.source.error
+        return True
+
     def run(self, stop_event: threading.Event) -> None:
         self.state = "running"
-        if self.timers.periods_ns:
-            self._run_with_timers(stop_event)
-        else:
-            self._run_inline(stop_event)
+        if self.source is not None:
+            self.source.start()
+        try:
+            if self.timers.periods_ns:
+                self._run_with_timers(stop_event)
+            else:
+                self._run_inline(stop_event)
+        finally:
+            if self.source is not None and not self.source.stop():
+                self.log.warning("source thread did not return within 5 s of the stop; leaving it behind")
+        self._source_ended()  # a failure raised after the stop still fails the operator
         self.state = "stopping"
         self._publish(self.host.stop())
         for pub in self.publishers.values():
@@ -301,7 +325,7 @@ class Node:
             self.inbox.handler = handle
             try:
                 while not (self.host.finished or failure):
-                    if stop_event.is_set() or "stop" in self.inbox.control:
+                    if stop_event.is_set() or "stop" in self.inbox.control or self._source_ended():
                         self.host.ctx.finish()
                         break
                     cond.wait(STATUS_PERIOD_S)
@@ -314,7 +338,7 @@ class Node:
     def _run_with_timers(self, stop_event: threading.Event) -> None:
         self.timers.start()
         while not self.host.finished:
-            if stop_event.is_set():
+            if stop_event.is_set() or self._source_ended():
                 self.host.ctx.finish()
                 break
             for port, msg in self.timers.due():
@@ -353,9 +377,10 @@ class Node:
         self._publish(self.host.push(port, msg))
 
     def _publish(self, outputs: list[Output]) -> None:
-        for port, msg in outputs:
-            self.publishers[port].put_message(msg)
-            self.out_by_port[port] += 1
+        with self._publish_lock:
+            for port, msg in outputs:
+                self.publishers[port].put_message(msg)
+                self.out_by_port[port] += 1
 
     def close(self) -> None:
         if self._token is not None:

@@ -11,7 +11,7 @@ import hashlib
 import logging
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
@@ -65,3 +65,33 @@ class Operator:
     def on_stop(self, ctx: Context) -> Emitted:
         """Flush: called once, after the inputs ended or the operator finished."""
         return None
+
+
+class SourceIO(Protocol):
+    """What the runtime gives a source's device thread."""
+
+    def emit(self, port: str, msg: Any) -> None:
+        """Publish one message now (checked against the declared outputs)."""
+
+    def stopping(self) -> bool:
+        """True once the flow is stopping: return from ``run_source`` soon after."""
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to ``seconds`` (a reconnect backoff); True if the flow is stopping."""
+
+    def receive_stamp_ns(self) -> int:
+        """Wall-clock time now (ns since the Unix epoch), for stamping data as it arrives."""
+
+
+class Source(Operator):
+    """An operator fed from outside the flow: a socket, a frame grabber, a robot controller.
+
+    This is where the world, and its clock, come in. ``run_source`` runs on a thread of its own and
+    may block on the device; the messages it emits are stamped with the device's time or with
+    ``io.receive_stamp_ns()``, the one clock an operator may read. Sources are not deterministic, so
+    a recording keeps what they emitted and replay starts downstream of them. Returning from
+    ``run_source`` ends the operator (the device ran out); raising fails it.
+    """
+
+    def run_source(self, ctx: Context, io: SourceIO) -> None:
+        raise NotImplementedError

@@ -20,6 +20,7 @@ from sonoflow.harness import timer_ticks
 from sonoflow.host import OperatorHost, Output
 from sonoflow.mcapio import RecordedMessage, Recording, RecordingWriter, read_recording
 from sonoflow.messages import decode, encode, has_header, msgdef, stamp_ns_of
+from sonoflow.operator import Source
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,11 @@ def _check_through(flow: Flow, through: Sequence[str]) -> None:
             close = difflib.get_close_matches(op, list(flow.operators), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise SonoflowError(f"--through: flow {flow.name!r} has no operator {op!r}{hint}")
+        if issubclass(flow.operators[op].cls, Source):
+            raise SonoflowError(
+                f"--through: operator {op!r} ({flow.operators[op].use}) is a source that reads a device; "
+                "its recorded outputs are replayed, so replay through the operators downstream of it"
+            )
 
 
 def replay(
