@@ -53,7 +53,14 @@ def cmd_check(args: argparse.Namespace) -> int:
     flow = _load(args)
     edges = sum(len(op.inputs) for op in flow.operators.values())
     print(f"{args.flow}: ok: flow {flow.name!r}, {len(flow.operators)} operators, {edges} inputs, seed {flow.seed}")
-    return 0
+    if args.against is None:
+        return 0
+    from sonoflow.flow import load_flow
+    from sonoflow.swap import format_report, swap_report
+
+    report = swap_report(load_flow(args.against), flow)
+    print(format_report(report, args.against))
+    return 0 if report.ok else 1
 
 
 def cmd_graph(args: argparse.Namespace) -> int:
@@ -293,6 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("check", help="validate a flow without running it")
     _flow_args(p)
+    p.add_argument("--against", metavar="BASE.yaml",
+                   help="also check the swap contract: every port consumed from a replaced operator of BASE "
+                        "is provided with the same type (exit 1 if not)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("graph", help="print a flow as a Mermaid graph")

@@ -125,3 +125,18 @@ def test_a_host_that_does_not_resolve_fails_the_start() -> None:
     assert result.returncode == 1
     expected = "OpenIGTLink server no-such-host.invalid:18944: host 'no-such-host.invalid' does not resolve"
     assert expected in result.stderr
+
+
+def test_rig_sweep_plus_runs_the_robot_with_images_from_the_server(tmp_path: Path) -> None:
+    port, rec = free_port(), tmp_path / "plus.mcap"
+    check = run_cli("check", "flows/rig_sweep_plus.yaml", "--against", "flows/rig_sweep.yaml")
+    assert check.returncode == 0 and "contract: ok" in check.stdout, check.stdout + check.stderr
+    with igtl_server(port, "--count", "12", "--rows", "600", "--cols", "800", "--rate-hz", "30"):
+        result = run_cli("run", "flows/rig_sweep_plus.yaml", "--record", str(rec), "--set", "planner.length_mm=5",
+                         "--set", f"us.port={port}", "--set", "us.max_images=12")
+    assert result.returncode == 0, result.stderr
+    recording = read_recording(rec)
+    images = [decode(m.payload, m.msgtype) for m in recording.messages(keys=["rig/us/image"])]
+    assert [image_index(array_from_image(m)) for m in images] == list(range(12))
+    assert (images[0].width, images[0].height, images[0].encoding) == (800, 600, "mono8")
+    assert len(list(recording.messages(keys=["rig/robot/wrench"]))) > 50
