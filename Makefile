@@ -32,6 +32,7 @@ bench: setup
 	$(PY) benchmarks/bench_us_emulator.py
 	$(PY) benchmarks/bench_rig_physics.py
 	$(PY) benchmarks/bench_rig_realtime.py
+	$(PY) benchmarks/bench_igtl_in.py
 
 clean:
 	rm -rf $(VENV)
