@@ -155,16 +155,22 @@ def image_from_array(array: np.ndarray, *, stamp_ns: int, frame_id: str = "") ->
     )
 
 
+_PIXEL_LAYOUTS = {"mono8": (np.uint8, 1), "mono16": (np.uint16, 1), "8UC1": (np.uint8, 1), "16UC1": (np.uint16, 1),
+                  "rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3)}
+
+
 def array_from_image(msg: Any) -> np.ndarray:
-    """The pixels of a mono8/mono16 ``sensor_msgs/Image`` as a (height, width) view."""
-    dtypes = {"mono8": np.uint8, "mono16": np.uint16, "8UC1": np.uint8, "16UC1": np.uint16}
-    dtype = dtypes.get(msg.encoding)
-    if dtype is None:
-        raise MessageError(f"image encoding {msg.encoding!r} is not supported (mono8, mono16)")
-    expected = msg.height * msg.width * np.dtype(dtype).itemsize
-    if len(msg.data) != expected or msg.step != msg.width * np.dtype(dtype).itemsize:
+    """The pixels of a mono8/mono16 (height, width) or rgb8/bgr8 (height, width, 3) ``sensor_msgs/Image``, as a view."""
+    layout = _PIXEL_LAYOUTS.get(msg.encoding)
+    if layout is None:
+        raise MessageError(f"image encoding {msg.encoding!r} is not supported ({', '.join(_PIXEL_LAYOUTS)})")
+    dtype, channels = layout
+    row_bytes = msg.width * channels * np.dtype(dtype).itemsize
+    expected = msg.height * row_bytes
+    if len(msg.data) != expected or msg.step != row_bytes:
         raise MessageError(
             f"image data has {len(msg.data)} bytes, step {msg.step}; "
             f"{msg.width}x{msg.height} {msg.encoding} needs {expected}"
         )
-    return np.asarray(msg.data).view(dtype).reshape(msg.height, msg.width)
+    shape = (msg.height, msg.width) if channels == 1 else (msg.height, msg.width, channels)
+    return np.asarray(msg.data).view(dtype).reshape(shape)
