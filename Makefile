@@ -33,6 +33,7 @@ bench: setup
 	$(PY) benchmarks/bench_rig_physics.py
 	$(PY) benchmarks/bench_rig_realtime.py
 	$(PY) benchmarks/bench_igtl_in.py
+	$(PY) benchmarks/bench_video_capture.py
 
 clean:
 	rm -rf $(VENV)

@@ -92,8 +92,9 @@ def decode(payload: bytes | memoryview, msgtype: str) -> Any:
 
 @cache
 def msgdef(msgtype: str) -> str:
-    """The ros2msg schema text MCAP stores for ``msgtype`` (with its dependencies)."""
-    return TYPESTORE.generate_msgdef(msgtype)[0]
+    """The ros2msg schema text MCAP stores for ``msgtype`` (with its dependencies), in ROS 2 syntax:
+    rosbags' default is ROS 1's (``time stamp``), which ROS 2 readers such as mcap_ros2 refuse."""
+    return TYPESTORE.generate_msgdef(msgtype, ros_version=2)[0]
 
 
 @cache
