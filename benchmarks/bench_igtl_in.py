@@ -38,7 +38,7 @@ import pyigtl
 
 from operators.bridges.openigtlink import IgtlReader, image_messages, parse_image
 from sonoflow.messages import array_from_image, decode, stamp_ns_of
-from sonoflow.transport import free_loopback_endpoint, open_client, open_router
+from sonoflow.transport import free_loopback_endpoint, free_loopback_port, open_client, open_router
 
 ROOT = Path(__file__).resolve().parents[1]
 FLOW = ROOT / "benchmarks" / "flows" / "igtl_in.yaml"
@@ -80,18 +80,13 @@ def start_server(port: int, count: int, rate_hz: float) -> subprocess.Popen[str]
     return proc
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 def index_of(pixels: np.ndarray) -> int:
     return int(struct.unpack("<I", pixels[0, :4].tobytes())[0])
 
 
 def run_pyigtl(count: int, rate_hz: float) -> tuple[list[float], set[int]]:
-    port = free_port()
+    port = free_loopback_port()
     server = start_server(port, count, rate_hz)
     client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
     latencies, seen = [], set()
@@ -108,7 +103,7 @@ def run_pyigtl(count: int, rate_hz: float) -> tuple[list[float], set[int]]:
 
 
 def run_reader(count: int, rate_hz: float) -> tuple[list[float], set[int]]:
-    port = free_port()
+    port = free_loopback_port()
     server = start_server(port, count, rate_hz)
     sock = socket.create_connection(("127.0.0.1", port))
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -131,7 +126,7 @@ def run_reader(count: int, rate_hz: float) -> tuple[list[float], set[int]]:
 
 
 def run_bridge(count: int, rate_hz: float) -> tuple[list[float], set[int]]:
-    port = free_port()
+    port = free_loopback_port()
     server = start_server(port, count, rate_hz)
     endpoint = free_loopback_endpoint()
     router = open_router(endpoint)

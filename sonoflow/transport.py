@@ -41,12 +41,16 @@ def control_key(namespace: str, target: str) -> str:
     return f"{namespace}/@ctl/{target}"
 
 
-def free_loopback_endpoint() -> str:
-    """A TCP endpoint on a loopback port that was free a moment ago."""
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    return f"tcp/127.0.0.1:{port}"
+        return int(sock.getsockname()[1])
+
+
+def free_loopback_endpoint() -> str:
+    """A Zenoh TCP endpoint on a loopback port that was free a moment ago."""
+    return f"tcp/127.0.0.1:{free_loopback_port()}"
 
 
 def _config(mode: str, *, listen: list[str], connect: list[str]) -> zenoh.Config:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -16,16 +15,12 @@ from operators.bridges.openigtlink import IgtlIn
 from sonoflow.harness import run_source
 from sonoflow.mcapio import read_recording
 from sonoflow.messages import array_from_image, decode
+from sonoflow.transport import free_loopback_port
 from tests.conftest import REPO, run_cli, sonoflow_cmd
 from tests.integration.igtl_server import SPACING_MM, frame, image_index
 
 FLOW = "tests/flows/igtl-in.yaml"
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextmanager
@@ -49,7 +44,7 @@ def wait_line(proc: subprocess.Popen[str], prefix: str) -> None:
 
 
 def test_images_and_poses_arrive_in_order_with_pixels_spacing_and_pose() -> None:
-    port = free_port()
+    port = free_loopback_port()
     with igtl_server(port, "--count", "15"):
         out = run_source(IgtlIn, config={"port": port, "max_images": 15}, timeout_s=30)
     images = [m for p, m in out if p == "image"]
@@ -69,7 +64,7 @@ def test_images_and_poses_arrive_in_order_with_pixels_spacing_and_pose() -> None
 
 
 def test_the_bridge_reconnects_after_the_server_is_killed_and_nothing_recorded_is_lost(tmp_path: Path) -> None:
-    port, rec = free_port(), tmp_path / "igtl.mcap"
+    port, rec = free_loopback_port(), tmp_path / "igtl.mcap"
     flow = subprocess.Popen(sonoflow_cmd("run", FLOW, "--record", str(rec), "--set", f"us.port={port}"), cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -94,7 +89,7 @@ def test_the_bridge_reconnects_after_the_server_is_killed_and_nothing_recorded_i
 
 
 def test_malformed_images_and_unsupported_types_are_named_skipped_and_the_stream_goes_on(tmp_path: Path) -> None:
-    port, rec = free_port(), tmp_path / "igtl.mcap"
+    port, rec = free_loopback_port(), tmp_path / "igtl.mcap"
     flow = subprocess.Popen(sonoflow_cmd("run", FLOW, "--record", str(rec), "--set", f"us.port={port}",
                                          "--set", "us.max_images=8"),
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -113,7 +108,7 @@ def test_malformed_images_and_unsupported_types_are_named_skipped_and_the_stream
 
 
 def test_a_port_nobody_listens_on_fails_the_flow_naming_host_and_port() -> None:
-    port = free_port()
+    port = free_loopback_port()
     result = run_cli("run", FLOW, "--no-record", "--set", f"us.port={port}", "--set", "us.give_up_after_s=1.0")
     assert result.returncode == 1
     assert f"OpenIGTLink server 127.0.0.1:{port} unreachable: [Errno 111] Connection refused" in result.stderr
@@ -128,7 +123,7 @@ def test_a_host_that_does_not_resolve_fails_the_start() -> None:
 
 
 def test_rig_sweep_plus_runs_the_robot_with_images_from_the_server(tmp_path: Path) -> None:
-    port, rec = free_port(), tmp_path / "plus.mcap"
+    port, rec = free_loopback_port(), tmp_path / "plus.mcap"
     check = run_cli("check", "flows/rig_sweep_plus.yaml", "--against", "flows/rig_sweep.yaml")
     assert check.returncode == 0 and "contract: ok" in check.stdout, check.stdout + check.stderr
     with igtl_server(port, "--count", "12", "--rows", "600", "--cols", "800", "--rate-hz", "30"):

@@ -25,6 +25,7 @@ import pytest
 
 from sonoflow.mcapio import read_recording
 from sonoflow.messages import array_from_image, decode, stamp_ns_of
+from sonoflow.transport import free_loopback_port
 from tests.conftest import REPO, run_cli
 
 HEADER = 58
@@ -114,11 +115,6 @@ def serve_peer(port: int, out_path: Path) -> None:
 # -- helpers ----------------------------------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 def start_peer(role: str, port: int, out: Path) -> subprocess.Popen[str]:
     return subprocess.Popen(
@@ -156,7 +152,7 @@ def stop_counts(output: str) -> dict[str, int]:
 def sweep(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict[str, Any]], str]:
     """The rig sweep with IgtlOut serving a raw-socket reader in another process."""
     tmp = tmp_path_factory.mktemp("igtl")
-    port, rec, out = free_port(), tmp / "sweep.mcap", tmp / "received.pkl"
+    port, rec, out = free_loopback_port(), tmp / "sweep.mcap", tmp / "received.pkl"
     peer = start_peer("read", port, out)
     try:
         result = run_cli("run", RIG_FLOW, "--record", str(rec), "--set", f"slicer.port={port}", timeout=300)
@@ -257,7 +253,7 @@ record:
 
 
 def test_client_mode_streams_to_pyigtls_own_server(tmp_path: Path) -> None:
-    port, out = free_port(), tmp_path / "served.pkl"
+    port, out = free_loopback_port(), tmp_path / "served.pkl"
     server = start_peer("serve", port, out)
     try:
         assert server.stdout is not None and server.stdout.readline().strip() == "listening"
@@ -294,7 +290,7 @@ def test_a_port_in_use_fails_the_start_naming_host_and_port(tmp_path: Path) -> N
 
 
 def test_a_server_that_never_answers_fails_a_waiting_client_naming_host_and_port(tmp_path: Path) -> None:
-    port = free_port()
+    port = free_loopback_port()
     result = run_cli("run", str(demo_flow(tmp_path, port, mode="client", extra=", wait_for_peer_s: 1")),
                      "--no-record", timeout=120)
     assert result.returncode != 0

@@ -43,6 +43,7 @@ from sonoflow.messages import (
     header,
     image_from_array,
 )
+from sonoflow.transport import free_loopback_port
 
 HEADER = pyigtl.MessageBase.IGTL_HEADER_SIZE
 
@@ -193,11 +194,6 @@ def test_bad_spacing_and_device_names_are_refused_with_what_was_wrong() -> None:
 # -- the socket layer, in-process -------------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 def recv_exact(sock: socket.socket, n: int) -> bytes:
     chunks, got = [], 0
@@ -253,7 +249,7 @@ class Reader(threading.Thread):
 
 
 def test_every_message_arrives_in_order_with_images_placed_by_pose_and_info(caplog: pytest.LogCaptureFixture) -> None:
-    port = free_port()
+    port = free_loopback_port()
     reader = Reader(port)
     reader.start()
     frames = [np.full((64, 32), i, np.uint8) for i in range(5)]
@@ -288,7 +284,7 @@ def test_every_message_arrives_in_order_with_images_placed_by_pose_and_info(capl
 
 
 def test_a_peer_that_does_not_read_costs_the_oldest_messages_not_memory(caplog: pytest.LogCaptureFixture) -> None:
-    port = free_port()
+    port = free_loopback_port()
     reader = Reader(port, read=False)
     reader.start()
     count = 200  # 200 x 480 kB: far more than loopback socket buffers hold
@@ -312,7 +308,7 @@ def test_a_peer_that_does_not_read_costs_the_oldest_messages_not_memory(caplog: 
 def test_with_no_peer_messages_are_dropped_and_counted(caplog: pytest.LogCaptureFixture) -> None:
     images = [("image", image_from_array(np.zeros((8, 8), np.uint8), stamp_ns=i)) for i in range(7)]
     with caplog.at_level("INFO"):
-        run_operator(IgtlOut, images, config={"port": free_port()})
+        run_operator(IgtlOut, images, config={"port": free_loopback_port()})
     assert "dropped 7 with no peer" in caplog.text
     assert caplog.text.count("no OpenIGTLink peer yet") == 1
 
@@ -332,14 +328,14 @@ def test_an_unknown_host_is_refused_naming_it() -> None:
 
 
 def test_a_server_that_is_not_there_fails_a_client_that_must_wait_for_it() -> None:
-    port = free_port()
+    port = free_loopback_port()
     with pytest.raises(IgtlLinkError, match=rf"\(client mode, 127\.0\.0\.1:{port}\) within wait_for_peer_s=0\.5 s "
                                             r"\(last attempt: Connection refused\)"):
         run_operator(IgtlOut, [], config={"mode": "client", "port": port, "wait_for_peer_s": 0.5})
 
 
 def test_a_client_reconnects_when_the_server_comes_back() -> None:
-    port = free_port()
+    port = free_loopback_port()
     with socket.socket() as server:
         server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         server.bind(("127.0.0.1", port))
