@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from simrig.controller import matrix_to_quat, quat_to_matrix
 from simrig.safety import ProbeCommand
 from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW, TissueSurface
 
@@ -42,6 +43,10 @@ class SweepConfig:
     settle_s: float = 0.5
     acceleration_mps2: float = 0.1
     quat_patient_xyzw: tuple[float, float, float, float] = TRANSVERSE_QUAT_XYZW
+    skin_chord_m: float | None = None
+    """Pitch the probe so its array lies on the skin chord of this length (the array's own length,
+    38 mm for the L8-3): on a lordotic back a level face lifts off at one end. None: hold the
+    orientation fixed, as the seed's transverse sweeps do."""
 
     def __post_init__(self) -> None:
         if not self.speed_mps > 0.0 or not self.acceleration_mps2 > 0.0:
@@ -88,6 +93,25 @@ def _motion_profile(t_s: float, cfg: SweepConfig) -> tuple[float, float, float]:
     return length - 0.5 * a * rest * rest, a * rest, total_t
 
 
+def on_skin_chord(surface: TissueSurface, x_m: float, y_m: float, quat_xyzw: FloatArray,
+                  chord_m: float) -> FloatArray:
+    """``quat_xyzw`` pitched about the probe's elevation axis so that its array axis (probe x) runs
+    along the skin chord of ``chord_m`` centred at (x, y): the slope a rigid array sees, smoothed
+    over the bumps of the spinous processes that a point normal would follow."""
+    rotation = quat_to_matrix(quat_xyzw)
+    along = rotation[:2, 0] / np.linalg.norm(rotation[:2, 0])
+    half = 0.5 * chord_m * along
+    ends = np.asarray(surface.skin_z_m(np.array([x_m + half[0], x_m - half[0]]),
+                                       np.array([y_m + half[1], y_m - half[1]])), dtype=np.float64)
+    x_axis = np.array([along[0], along[1], (ends[0] - ends[1]) / chord_m])
+    x_axis /= np.linalg.norm(x_axis)
+    y_axis = np.array([rotation[0, 1], rotation[1, 1], 0.0])  # elevation stays level: only the pitch changes
+    y_axis -= y_axis.dot(x_axis) * x_axis
+    y_axis /= np.linalg.norm(y_axis)
+    out = np.column_stack([x_axis, y_axis, np.cross(x_axis, y_axis)])
+    return np.asarray(matrix_to_quat(out), dtype=np.float64)
+
+
 def sweep_duration_ns(cfg: SweepConfig) -> int:
     """Sim time from the first setpoint until the probe stops at the end of the sweep."""
     _, _, move_t = _motion_profile(0.0, cfg)
@@ -110,13 +134,16 @@ def sweep_setpoint(t_ns: int, cfg: SweepConfig, surface: TissueSurface | None = 
     x, y0 = cfg.start_patient_xy_m
     y = y0 + distance
     z = 0.0
+    quat = np.asarray(cfg.quat_patient_xyzw, dtype=np.float64)
     if surface is not None:
         z = float(np.asarray(surface.skin_z_m(np.array([x]), np.array([y])), dtype=np.float64)[0])
+        if cfg.skin_chord_m is not None:
+            quat = on_skin_chord(surface, x, y, quat, cfg.skin_chord_m)
     return SweepSetpoint(
         phase=phase,
         position_patient_m=np.array([x, y, z], dtype=np.float64),
         velocity_patient_mps=np.array([0.0, speed if phase == "move" else 0.0, 0.0]),
-        quat_patient_xyzw=np.asarray(cfg.quat_patient_xyzw, dtype=np.float64),
+        quat_patient_xyzw=quat,
         force_n=force,
         progress_m=distance,
     )

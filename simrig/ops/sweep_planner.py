@@ -16,9 +16,9 @@ from sonoflow.messages import ProbeCommand, Tick, stamp_ns_of
 from sonoflow.operator import Context, Operator, Yields
 
 SAGITTAL_ROTATION = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-"""patient_from_probe for a paramedian-sagittal view: array along the spine, beam into the back.
-The face is not tilted to follow the skin's slope along the spine, so on a curved back one end of
-the 38 mm array can lift off (black columns)."""
+"""patient_from_probe for a paramedian-sagittal view on level skin: array along the spine, beam into
+the back. The sweep pitches it onto the skin chord under the array (SweepConfig.skin_chord_m)."""
+ARRAY_LENGTH_M = 0.038  # the L8-3's aperture
 
 
 class SweepPlanner(Operator):
@@ -33,6 +33,9 @@ class SweepPlanner(Operator):
         hold_s: float = Field(0.5, ge=0, description="keep commanding the end pose this long")
         orientation: Literal["transverse", "paramedian_sagittal"] = "transverse"
         lateral_offset_mm: float = Field(15.0, ge=0, le=40, description="paramedian: off the midline")
+        follow_skin: bool | None = Field(
+            None, description="pitch the array onto the skin under it; None: in sagittal sweeps only (the "
+                              "seed's transverse sweeps hold the orientation)")
 
     inputs = {"tick": Tick}
     outputs = {"command": ProbeCommand}
@@ -48,6 +51,7 @@ class SweepPlanner(Operator):
             force_n=force_n,
             start_patient_xy_m=(cfg.lateral_offset_mm / 1000 if sagittal else 0.0, 0.0),
             quat_patient_xyzw=tuple(matrix_to_quat(SAGITTAL_ROTATION)) if sagittal else TRANSVERSE_QUAT_XYZW,
+            skin_chord_m=ARRAY_LENGTH_M if (sagittal if cfg.follow_skin is None else cfg.follow_skin) else None,
         )
         self._done_ns: int | None = None
 

@@ -8,10 +8,11 @@ from typing import Any
 import numpy as np
 
 from simrig.controller import Pose, quat_to_matrix
-from simrig.ops.common import pose_msg
+from simrig.ops.common import SubjectConfig, pose_from_msg, pose_msg
 from simrig.ops.robot_rig import RobotRig
 from simrig.ops.sweep_planner import SweepPlanner
 from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW
+from simrig.ultrasound import ProbeGeometry, render_frame
 from sonoflow.harness import run_operator
 from sonoflow.messages import ProbeCommand
 
@@ -53,3 +54,21 @@ def test_a_paramedian_sagittal_sweep_holds_its_force_off_the_midline() -> None:
     assert abs(last.position.x - 0.015) < 0.002 and abs(last.position.y - 0.020) < 0.002
     along_spine = quat_to_matrix([last.orientation.x, last.orientation.y, last.orientation.z, last.orientation.w])
     assert along_spine[1, 0] > 0.9  # the array (probe x) points cranially (measured 0.97: ~13 deg of tilt)
+
+
+def _dark_line_fractions(follow_skin: bool) -> list[float]:
+    """Fraction of scanlines with no echo (face off the skin) in frames over the sacral slope, 2 N."""
+    sweep = {"length_mm": 40, "speed_mm_s": 40, "orientation": "paramedian_sagittal", "force_n": 2.0,
+             "follow_skin": follow_skin}
+    commands = run_operator(SweepPlanner, config=sweep, timers={"tick": TICK_NS}, seed=3)
+    out = run_operator(RobotRig, [("command", c) for _, c in commands], timers={"tick": TICK_NS}, seed=3)
+    patient, probe = SubjectConfig().build(3), ProbeGeometry.linear()
+    poses = [m.pose for port, m in out if port == "probe_pose"][120:220:20]
+    frames = [render_frame(patient, pose_from_msg(p).matrix, probe, force_n=2.0) for p in poses]
+    return [float((f.bmode.max(axis=0) == 0).mean()) for f in frames]
+
+
+def test_a_sagittal_sweep_pitches_the_array_onto_the_skin_so_no_end_lifts_off() -> None:
+    level = _dark_line_fractions(follow_skin=False)
+    assert max(level) > 0.05  # the lordotic slope lifts one end of a level 38 mm face at 2 N ...
+    assert max(_dark_line_fractions(follow_skin=True)) == 0.0  # ... and not of one on the skin chord
