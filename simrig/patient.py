@@ -23,6 +23,7 @@ How the parameters act:
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import asdict, dataclass
@@ -150,7 +151,7 @@ _BACK_RADIUS_M = 0.35
 _SKIN_FOLLOWS_SPINE = 0.7
 _TABLE_Y0_M, _TABLE_Y1_M, _TABLE_STEP_M = -0.25, 0.45, 2.5e-4
 _FINE_STEP_M = 5e-5
-_TILE = (64, 64)
+_TILE = (16, 32)
 
 
 def fat_thickness_m(bmi: float) -> float:
@@ -179,6 +180,13 @@ def _rot_z(deg: float) -> FloatArray:
     a = math.radians(deg)
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _set_where(labels: LabelArray, value: LabelArray | np.int8, where: BoolArray) -> None:
+    """``labels[where] = value`` in place, as int8 arithmetic (a few times faster than a masked copy)."""
+    step = np.subtract(value, labels, dtype=np.int8)
+    step *= where
+    labels += step
 
 
 def _arc_sag_m(y_m: FloatArray, chord_m: float, bend_deg: float) -> FloatArray:
@@ -359,6 +367,8 @@ class Patient:
         table = np.stack([self._skin_base - self._skin_offset, self._bump, self._xmid, lig])
         fine_y = np.arange(_TABLE_Y0_M, _TABLE_Y1_M + _FINE_STEP_M / 2, _FINE_STEP_M)
         self._fine_table = np.stack([np.interp(fine_y, self._ygrid, row) for row in table]).astype(np.float32)
+        # The same, one row per y: what tissue_labels_xyz looks up (one gather for all four).
+        self._fine_rows = np.ascontiguousarray(self._fine_table.T)
 
         self._centres = np.array(centres, dtype=np.float32)
         self._axes = np.array(axes, dtype=np.float32)
@@ -474,39 +484,48 @@ class Patient:
         if not shape:
             return self.tissue_labels_xyz(xb.reshape(1), yb.reshape(1), zb.reshape(1)).reshape(shape)
         x, y, z = (np.asarray(c, dtype=np.float32, order="C") for c in (xb, yb, zb))
-        row = self._curve_rows(y)
-        dx = x - np.take(self._fine_table[2], row)
+        # The curves at each point's y, all four in one lookup (skin base, bump, midline x,
+        # ligament floor: the columns of _fine_rows).
+        curves = np.take(self._fine_rows, self._curve_rows(y), axis=0, mode="wrap")  # rows clipped in range
+        dx = np.subtract(x, curves[..., 2])
         # Skin: the lordotic curve, the spinous bumps, the rounded back.
-        depth = np.take(self._fine_table[0], row)
         if self.bump_height_m > 0.0:
             bump = dx * dx
             bump *= np.float32(-0.5 / _BUMP_SIGMA_X_M**2)
             np.exp(bump, out=bump)
-            bump *= np.take(self._fine_table[1], row)
-            depth += bump
-        depth -= x * x * np.float32(0.5 / _BACK_RADIUS_M)
+            bump *= curves[..., 1]
+            depth = np.add(curves[..., 0], bump, out=bump)
+        else:
+            depth = curves[..., 0].copy()
+        back = x * x
+        back *= np.float32(0.5 / _BACK_RADIUS_M)
+        depth -= back
         depth -= z
         fat_bottom = np.float32(self.skin_thickness_m + self.fat_thickness_m)
         # MUSCLE=4, FAT=3, SKIN=2, AIR=1: count the layer boundaries above the point.
         labels = np.full(depth.shape, TissueId.MUSCLE, dtype=np.int8)
-        labels -= depth < fat_bottom
-        labels -= depth < np.float32(self.skin_thickness_m)
-        labels -= depth < 0.0
+        below = np.less(depth, fat_bottom, out=np.empty(depth.shape, dtype=bool))
+        labels -= below.view(np.int8)
+        labels -= np.less(depth, np.float32(self.skin_thickness_m), out=below).view(np.int8)
+        labels -= np.less(depth, 0.0, out=below).view(np.int8)
         # Interspinous ligament: the midline strip below the fat, down to the laminae.
         near = np.flatnonzero((np.abs(dx) < _LIGAMENT_HALF_WIDTH_M).ravel())
         if near.size:
-            floor = np.take(self._fine_table[3], row.ravel()[near])
+            floor = curves.reshape(-1, 4)[near, 3]
             lig = (z.ravel()[near] > floor) & (depth.ravel()[near] >= fat_bottom)
             labels.reshape(-1)[near[lig]] = TissueId.LIGAMENT
         solid = self._primitive_labels(x, y, z, self._order)
-        np.copyto(labels, solid, where=(solid > 0) & (depth >= 0.0))
+        # Bone and canal replace the soft layers below the skin, never the air above it.
+        np.greater_equal(depth, 0.0, out=below)
+        below &= solid > 0
+        _set_where(labels, solid, below)
         return labels
 
-    def _curve_rows(self, y: Float32Array) -> NDArray[np.intp]:
+    def _curve_rows(self, y: Float32Array) -> NDArray[np.int32]:
         """Row of the 0.05 mm curve tables nearest to each ``y``."""
         t = (y - np.float32(_TABLE_Y0_M)) * np.float32(1.0 / _FINE_STEP_M) + np.float32(0.5)
         np.clip(t, 0.0, np.float32(self._fine_table.shape[1] - 1), out=t)
-        return t.astype(np.intp)
+        return t.astype(np.int32)
 
     def _bone_inside(self, x: Float32Array, y: Float32Array, z: Float32Array) -> BoolArray:
         """Whether each point lies inside any bone primitive."""
@@ -518,7 +537,8 @@ class Patient:
         """Label of the last of ``prims`` containing each point (0: none), culled per tile.
 
         The points are viewed as a 2-D grid cut into tiles; each primitive is tested only on
-        the rectangle of tiles whose bounding boxes meet its own (views, no copies).
+        the rectangle of tiles that may meet it (see :meth:`_tiles_meeting`).  The three
+        coordinates are stacked so that each step of a test is one numpy call for all three.
         """
         shape = x.shape
         n_b = shape[-1] if len(shape) >= 1 else 1
@@ -526,50 +546,88 @@ class Patient:
         ta, tb = min(n_a, _TILE[0]), min(n_b, _TILE[1])
         pad_a, pad_b = (-n_a) % ta, (-n_b) % tb
         ga, gb = (n_a + pad_a) // ta, (n_b + pad_b) // tb
-        grids = []
-        for c in (x, y, z):
-            g = c.reshape(n_a, n_b)
+        pts = np.empty((3, ga * ta, gb * tb), dtype=np.float32)
+        for c, arr in enumerate((x, y, z)):
+            g = arr.reshape(n_a, n_b)
             if pad_a or pad_b:
                 g = np.pad(g, ((0, pad_a), (0, pad_b)), mode="edge")
-            grids.append(g)
-        views = [g.reshape(ga, ta, gb, tb) for g in grids]
-        lo = np.stack([v.min(axis=(1, 3)) for v in views], axis=-1)
-        hi = np.stack([v.max(axis=(1, 3)) for v in views], axis=-1)
+            pts[c] = g
+        # Tile bounds: across the rows of a tile first (whole contiguous rows), then along them.
+        across = pts.reshape(3, ga, ta, gb * tb)
+        lo = across.min(axis=2).reshape(3, ga, gb, tb).min(axis=3)
+        hi = across.max(axis=2).reshape(3, ga, gb, tb).max(axis=3)
         out = np.zeros((ga * ta, gb * tb), dtype=np.int8)
-        p_lo, p_hi = self._lo[prims], self._hi[prims]
-        hit = np.all(lo[None] <= p_hi[:, None, None, :], axis=-1) & np.all(hi[None] >= p_lo[:, None, None, :], axis=-1)
-        rows, cols = hit.any(axis=2), hit.any(axis=1)
-        r0, r1 = rows.argmax(axis=1), ga - rows[:, ::-1].argmax(axis=1)
-        c0, c1 = cols.argmax(axis=1), gb - cols[:, ::-1].argmax(axis=1)
-        for k in np.flatnonzero(rows.any(axis=1)):
+        hit = self._tiles_meeting(prims, lo, hi)
+        rows_hit, cols_hit = np.asarray(hit.any(axis=2)), np.asarray(hit.any(axis=1))
+        r0, r1 = rows_hit.argmax(axis=1), ga - rows_hit[:, ::-1].argmax(axis=1)
+        c0, c1 = cols_hit.argmax(axis=1), gb - cols_hit[:, ::-1].argmax(axis=1)
+        for k in np.flatnonzero(rows_hit.any(axis=1)):
             p = int(prims[k])
             a = slice(int(r0[k]) * ta, int(r1[k]) * ta)
             b = slice(int(c0[k]) * tb, int(c1[k]) * tb)
-            inside = self._inside_primitive(p, grids[0][a, b], grids[1][a, b], grids[2][a, b])
-            block = out[a, b]
-            block[inside] = self._prim_label[p]
+            _set_where(out[a, b], self._prim_label[p], self._inside_primitive(p, pts[:, a, b]))
         return np.ascontiguousarray(out[:n_a, :n_b]).reshape(shape)
 
-    def _inside_primitive(self, p: int, px: Float32Array, py: Float32Array, pz: Float32Array) -> BoolArray:
-        """Rounded box test: inside iff the distance to the inner box is below the rounding."""
-        cx, cy, cz = self._centres[p]
-        dx, dy, dz = px - cx, py - cy, pz - cz
+    def _tiles_meeting(self, prims: NDArray[np.intp], lo: Float32Array, hi: Float32Array) -> BoolArray:
+        """``(prims, tiles_a, tiles_b)``: whether a tile with corners ``lo``, ``hi`` (``(3, a, b)``)
+        may meet each primitive.
+
+        Conservative (a tile that meets is never culled): bounding boxes, then the tile's
+        bounding sphere against the primitive's box in the primitive's frame, with 10 um to spare
+        for float32 rounding.  Primitives away from the whole grid are dropped first, so the
+        per-tile tests run on the few that are near.
+        """
+        ga, gb = lo.shape[1:]
+        hit = np.zeros((prims.size, ga, gb), dtype=bool)
+        t_lo, t_hi = lo.reshape(3, -1).T, hi.reshape(3, -1).T  # (tiles, 3)
+        p_lo, p_hi = self._lo[prims], self._hi[prims]
+        meets = (p_lo <= t_hi.max(axis=0)) & (p_hi >= t_lo.min(axis=0))
+        near = np.flatnonzero(meets[:, 0] & meets[:, 1] & meets[:, 2])
+        if near.size == 0:
+            return hit
+        p = prims[near]
+        ok = (t_lo <= p_hi[near, None, :]) & (t_hi >= p_lo[near, None, :])  # (near, tiles, 3)
+        centre = 0.5 * (t_lo.astype(np.float64) + t_hi)
+        radius = 0.5 * np.sqrt(np.square(t_hi.astype(np.float64) - t_lo).sum(axis=1)) + 1e-5
+        centres, axes, half = self._cull_boxes
+        local = np.abs(np.matmul(centre[None] - centres[p, None, :], axes[p]))
+        local -= half[p, None, :]
+        ok &= local <= radius[None, :, None]
+        hit[near] = (ok[..., 0] & ok[..., 1] & ok[..., 2]).reshape(near.size, ga, gb)
+        return hit
+
+    @functools.cached_property
+    def _cull_boxes(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Centres, axes and half extents of the primitives in float64, for :meth:`_tiles_meeting`."""
+        half = self._limits.astype(np.float64) + np.sqrt(self._r2.astype(np.float64))[:, None]
+        return self._centres.astype(np.float64), self._axes.astype(np.float64), half
+
+    def _inside_primitive(self, p: int, pts: Float32Array) -> BoolArray:
+        """Rounded box test of points stacked as ``(3, ...)``: inside iff the distance to the
+        inner box is below the rounding.  Stacked, each step is one numpy call for all axes.
+
+        The arithmetic is that of a per-axis loop: local coordinate ``a`` is
+        ``dx r[0, a] + dy r[1, a] + dz r[2, a]`` (in that order), the squared distances are
+        summed over the axes in order, so stacking changes no bit.  The distance beyond the
+        inner box, ``max(v, 0)`` of ``v = |local| - limit``, is taken doubled as ``v + |v|``
+        (exact; numpy's maximum against a scalar is several times slower than an add), so
+        the sum is compared with ``4 r^2`` (scaling by 4 is exact too).
+        """
+        lead = (slice(None),) + (None,) * (pts.ndim - 1)
+        d = pts - self._centres[p][lead]
         rot = self._axes[p]
-        lim = self._limits[p]
-        total = np.zeros(dx.shape, dtype=np.float32)
-        part = np.empty(dx.shape, dtype=np.float32)
-        for a in range(3):
-            local = dx * rot[0, a]
-            np.multiply(dy, rot[1, a], out=part)
-            local += part
-            np.multiply(dz, rot[2, a], out=part)
-            local += part
-            np.abs(local, out=local)
-            local -= lim[a]
-            np.maximum(local, np.float32(0.0), out=local)
-            local *= local
-            total += local
-        return np.asarray(total < self._r2[p], dtype=bool)
+        local = d[0] * rot[0][lead]
+        part = d[1] * rot[1][lead]
+        local += part
+        np.multiply(d[2], rot[2][lead], out=part)
+        local += part
+        np.abs(local, out=local)
+        local -= self._limits[p][lead]
+        local += np.abs(local, out=part)
+        local *= local
+        total = np.add(local[0], local[1], out=part[0])
+        total += local[2]
+        return np.less(total, np.float32(4.0) * self._r2[p], out=np.empty(total.shape, dtype=bool))
 
     # ----------------------------------------------------------------------------- truth
 

@@ -54,6 +54,7 @@ ComplexArray = NDArray[np.complex64]
 LabelArray = NDArray[np.int8]
 BoolArray = NDArray[np.bool_]
 _G = TypeVar("_G", bound=np.generic)
+_L = TypeVar("_L", bound=NDArray[np.integer])
 
 #: Echo amplitude of a unit-strength tissue voxel field relative to a perfect reflector.
 SCATTER_AMPLITUDE = 0.02
@@ -64,6 +65,9 @@ _REVERB_MIN_DEPTH_M = 1e-3
 #: Half width of the reflector patch that reverberates.
 _REVERB_WINDOW_M = 2e-3
 _TABLE_BITS = 16
+#: Fixed-point resolution of the summed echo losses: 2**-32 nepers (a few 1e-8 over a line),
+#: with room for 2**31 nepers (a line of bone loses a few hundred).
+_LOSS_BITS = 32
 _HASH_PRIMES = (np.uint32(0x9E3779B1), np.uint32(0x85EBCA77), np.uint32(0xC2B2AE3D))
 
 
@@ -256,22 +260,22 @@ def _undeformed_samples(probe: ProbeGeometry) -> int:
 
 @dataclass(frozen=True)
 class _Tables:
-    impedance: Float32Array
-    slowness: FloatArray  # c0 / c per label
+    """Per-label (and per label pair) constants of a tissue table seen by a probe."""
+
     speed_ratio: FloatArray  # c / c0 per label
-    atten_np: Float32Array  # two-way amplitude loss per display sample, nepers
+    slowness_fixed: NDArray[np.int64]  # c0 / c per label in units of 2**-tof_bits display samples
+    tof_bits: int
     strength: Float32Array
-    occupancy: Float32Array
     occupancy_u16: NDArray[np.uint32]  # occupancy * 2**16, compared with 16 hash bits
     inv_cell: Float32Array  # (3, labels)
+    uniform_cell: tuple[bool, bool, bool]  # every tissue has the same lattice along x, y, z
     inv_fascicle: Float32Array
     fascicle_sigma: Float32Array
-    pair_rho: Float32Array  # amplitude reflection (Z2 - Z1) / (Z2 + Z1) per (above, below) pair
-    pair_t: Float32Array  # transmission 1 - R of the pair, once down and once back
-    pair_log_t: Float32Array
-    is_bone: BoolArray
-    uniform_cell: tuple[bool, bool, bool]  # every tissue has the same lattice along x, y, z
-    uniform_fascicle: bool
+    striated_inv_cell: np.float32 | None  # inv_fascicle shared by every tissue with a contrast, if it is
+    # Per (above, below) pair: amplitude reflection rho = (Z2 - Z1) / (Z2 + Z1) as the real part
+    # and transmission 1 - R (once down and once back) as the imaginary part: one lookup for both.
+    pair_rho_t: ComplexArray
+    pair_step_fixed: NDArray[np.int64]  # log transmission less the lower tissue's attenuation, 2**-_LOSS_BITS Np
 
 
 @lru_cache(maxsize=32)
@@ -283,28 +287,32 @@ def _tables(tissues: tuple[Tissue, ...], probe: ProbeGeometry) -> _Tables:
     speed = np.array([t.sound_speed_m_s for t in tissues])
     path_cm = du * speed / c0 * 100.0
     atten_db = 2.0 * np.array([t.attenuation_db_cm_mhz for t in tissues]) * f_mhz * path_cm
+    atten_np = (atten_db * math.log(10.0) / 20.0).astype(np.float32)  # two-way, per display sample
     density = np.array([t.scatterer_density_mm3 for t in tissues])
     z = np.array([t.impedance_mrayl for t in tissues], dtype=np.float32)
     rho = (z[None, :] - z[:, None]) / (z[None, :] + z[:, None])  # [above, below]
     cells = np.array([t.scatter_cell_m for t in tissues])
     refl = np.minimum(rho * rho, np.float32(0.999999))
+    # The echo's loss per sample, rounded to float32 as it used to be summed, then held in
+    # fixed point so that the sums along a line are exact integer sums.
+    step = (np.log1p(-refl).astype(np.float32) - atten_np[None, :]).ravel()
+    # Time of flight in fixed point too: the resolution (2**-40 samples for soft tissue) is far
+    # below the 1e-9 samples the arrival rounding allows for, and every sum stays exact in float64.
+    tof_bits = min(40, 52 - math.ceil(math.log2(float(np.max(c0 / speed)) * (_physical_samples(probe) + 1))))
+    striated = {np.float32(1.0 / t.fascicle_cell_m) for t in tissues if t.fascicle_contrast != 0.0}
     return _Tables(
-        impedance=np.array([t.impedance_mrayl for t in tissues], dtype=np.float32),
-        slowness=c0 / speed,
         speed_ratio=speed / c0,
-        atten_np=(atten_db * math.log(10.0) / 20.0).astype(np.float32),
+        slowness_fixed=np.rint(c0 / speed * 2.0**tof_bits).astype(np.int64),
+        tof_bits=tof_bits,
         strength=np.array([t.scatterer_strength for t in tissues], dtype=np.float32),
-        occupancy=(1.0 - np.exp(-density * voxel_mm3)).astype(np.float32),
         occupancy_u16=np.rint((1.0 - np.exp(-density * voxel_mm3)) * 65536.0).astype(np.uint32),
         inv_cell=np.ascontiguousarray(1.0 / cells.T).astype(np.float32),
-        is_bone=np.array([t.is_bone for t in tissues]),
+        uniform_cell=(len(set(cells[:, 0])) == 1, len(set(cells[:, 1])) == 1, len(set(cells[:, 2])) == 1),
         inv_fascicle=np.array([1.0 / t.fascicle_cell_m for t in tissues], dtype=np.float32),
         fascicle_sigma=np.array([t.fascicle_contrast for t in tissues], dtype=np.float32),
-        pair_rho=rho.ravel().astype(np.float32),
-        pair_t=(1.0 - refl).ravel().astype(np.float32),
-        pair_log_t=np.log1p(-refl).ravel().astype(np.float32),
-        uniform_cell=(len(set(cells[:, 0])) == 1, len(set(cells[:, 1])) == 1, len(set(cells[:, 2])) == 1),
-        uniform_fascicle=len({t.fascicle_cell_m for t in tissues}) == 1,
+        striated_inv_cell=np.float32(striated.pop()) if len(striated) == 1 else None,
+        pair_rho_t=(rho.ravel() + 1j * (1.0 - refl).ravel()).astype(np.complex64),
+        pair_step_fixed=np.rint(step.astype(np.float64) * 2.0**_LOSS_BITS).astype(np.int64),
     )
 
 
@@ -321,11 +329,15 @@ def _speckle_table(seed: int) -> ComplexArray:
 
 
 def _hash32(
-    ix: NDArray[np.uint32], iy: NDArray[np.uint32] | np.uint32, iz: NDArray[np.uint32], seed: int
+    ix: NDArray[np.uint32], iy: NDArray[np.uint32] | np.uint32 | None, iz: NDArray[np.uint32], seed: int
 ) -> NDArray[np.uint32]:
-    """A murmur-style mix of three lattice indices and the seed (no structure, no collisions)."""
+    """A murmur-style mix of three lattice indices and the seed (no structure, no collisions).
+
+    ``iy`` None is index 0 (its term is 0, so the pass over it is skipped).
+    """
     h = ix * _HASH_PRIMES[0]
-    h ^= iy * _HASH_PRIMES[1]
+    if iy is not None:
+        h ^= iy * _HASH_PRIMES[1]
     h ^= iz * _HASH_PRIMES[2]
     h ^= np.uint32((seed ^ (seed >> 32)) & 0xFFFFFFFF)
     h ^= h >> np.uint32(15)
@@ -351,50 +363,109 @@ def speckle_field(
     seed: the same point always gives the same value, another point an independent one.  A
     voxel holds a scatterer with probability ``1 - exp(-density * volume)``.
     """
+    return _speckle(x_m, y_m, z_m, _checked_labels(labels, tissues, "speckle_field labels"), tissues, probe, seed)
+
+
+def _speckle(
+    x_m: Float32Array,
+    y_m: Float32Array,
+    z_m: Float32Array,
+    labels: LabelArray | NDArray[np.intp],
+    tissues: tuple[Tissue, ...],
+    probe: ProbeGeometry,
+    seed: int,
+    keep: BoolArray | None = None,
+    out: ComplexArray | None = None,
+) -> ComplexArray:
+    """:func:`speckle_field` of checked labels, with its per-label lookups folded: strength and
+    fibre-bundle brightness come from one table by (label, bundle value), see
+    :func:`_amplitude_table`.  Samples outside ``keep`` (when given) get no scatter; ``out``
+    (when given) receives the result."""
     tab = _tables(tissues, probe)
-    # Truncation of a positive number is floor: shift by 2**16 cells (6.5 m) first.
-    offset = np.float32(65536.0)
     # Small-table lookups are several times faster with intp (np.take faster than indexing).
-    li = labels if labels.dtype == np.intp else labels.astype(np.intp)
-
-    def per_label(values: Float32Array, uniform: bool) -> Float32Array | np.float32:
-        # A constant when every tissue shares the value (the common case): no lookup.
-        return values[0] if uniform else np.take(values, li)
-
-    ix = (x_m * per_label(tab.inv_cell[0], tab.uniform_cell[0]) + offset).astype(np.int32).view(np.uint32)
-    iy = (y_m * per_label(tab.inv_cell[1], tab.uniform_cell[1]) + offset).astype(np.int32).view(np.uint32)
-    iz = (z_m * per_label(tab.inv_cell[2], tab.uniform_cell[2]) + offset).astype(np.int32).view(np.uint32)
-    h = _hash32(ix, iy, iz, seed)
-    values = np.take(_speckle_table(seed), h >> np.uint32(32 - _TABLE_BITS))
-    occupied = (h & np.uint32(0xFFFF)) < np.take(tab.occupancy_u16, li)
-    amp = np.take(tab.strength, li)
-    amp *= occupied
+    li = np.asarray(labels, dtype=np.intp)
+    occupancy = _lookup(tab.occupancy_u16, li)
+    # Lattice per axis: a constant when every tissue shares it (the common case), else per sample.
+    inv_cell: list[Float32Array | np.float32] = [
+        tab.inv_cell[c][0] if tab.uniform_cell[c] else _lookup(tab.inv_cell[c], li) for c in range(3)
+    ]
+    h = _lattice_hash(x_m, y_m, z_m, inv_cell, seed)
+    values = _lookup(_speckle_table(seed), h >> np.uint32(32 - _TABLE_BITS), out=out)
+    h &= np.uint32(0xFFFF)
+    occupied = np.less(h, occupancy, out=np.empty(h.shape, dtype=bool))
+    if keep is not None:
+        occupied &= keep
     if tab.fascicle_sigma.any():
-        # Fibre bundles: a brightness per cell across the fibres, the same along them.  The
-        # fibres run cranio-caudally with a slight slope and waviness; the cells are laid like
-        # bricks (staggered in depth from column to column) so no lattice shows.
-        inv_f = per_label(tab.inv_fascicle, tab.uniform_fascicle)
-        wave = np.sin(y_m * np.float32(2.0 * math.pi / 0.023) + x_m * np.float32(140.0))
-        wave *= np.float32(4e-4)
-        wave += z_m
-        wave += np.float32(0.07) * y_m
-        column = x_m * inv_f
-        column += offset
-        np.floor(column, out=column)
-        golden = column * np.float32(0.618034)
-        stagger = golden - np.floor(golden, out=golden)
-        wave *= inv_f
-        wave += offset
-        wave += stagger
-        fz = wave.astype(np.int32).view(np.uint32)
-        fx = column.astype(np.int32).view(np.uint32)
-        hf = _hash32(fx, np.uint32(0), fz, seed ^ 0x5A5A5A5A)
-        brightness = np.take(_fascicle_table(seed), hf >> np.uint32(24))
-        brightness *= np.take(tab.fascicle_sigma, li)
-        brightness += np.float32(1.0)
-        amp *= brightness
+        # Strength times fibre-bundle brightness, one lookup by (label, bundle value).
+        k = _fascicle_bucket(x_m, y_m, z_m, li, tab, seed)
+        k += li * 256
+        amp = _lookup(_amplitude_table(tissues, probe, seed).reshape(-1), k)
+    else:
+        amp = _lookup(tab.strength, li)
+    amp *= occupied
     values *= amp
     return values
+
+
+@lru_cache(maxsize=16)
+def _amplitude_table(tissues: tuple[Tissue, ...], probe: ProbeGeometry, seed: int) -> Float32Array:
+    """``(labels, 256)``: scatterer strength times fibre-bundle brightness ``1 + sigma n`` for each
+    of the 256 bundle values ``n`` (:func:`_fascicle_table`), rounded as when done per sample."""
+    tab = _tables(tissues, probe)
+    brightness = _fascicle_table(seed)[None, :] * tab.fascicle_sigma[:, None]
+    brightness += np.float32(1.0)
+    return _read_only(np.asarray(tab.strength[:, None] * brightness, dtype=np.float32))
+
+
+def _lattice_hash(
+    x_m: Float32Array,
+    y_m: Float32Array,
+    z_m: Float32Array,
+    inv_cell: list[Float32Array | np.float32],
+    seed: int,
+) -> NDArray[np.uint32]:
+    """:func:`_hash32` of the scatterer cell holding each point (cells ``1 / inv_cell`` per axis)."""
+    # Truncation of a positive number is floor: shift by 2**16 cells (6.5 m) first.
+    offset = np.float32(65536.0)
+    cells = []
+    for coord, inv in zip((x_m, y_m, z_m), inv_cell, strict=True):
+        scaled = coord * inv
+        scaled += offset
+        cells.append(scaled.astype(np.int32).view(np.uint32))
+    return _hash32(cells[0], cells[1], cells[2], seed)
+
+
+def _fascicle_bucket(
+    x_m: Float32Array, y_m: Float32Array, z_m: Float32Array, li: NDArray[np.intp], tab: _Tables, seed: int
+) -> NDArray[np.intp]:
+    """Fibre bundles: which of the 256 bundle values (:func:`_fascicle_table`) each point gets.
+
+    A value per cell across the fibres, the same along them.  The fibres run cranio-caudally
+    with a slight slope and waviness; the cells are laid like bricks (staggered in depth from
+    column to column) so no lattice shows.  Only tissues with a fascicle contrast use the
+    value, so their cell size is all that matters: a constant when they share it.
+    """
+    offset = np.float32(65536.0)
+    inv_f = tab.striated_inv_cell if tab.striated_inv_cell is not None else _lookup(tab.inv_fascicle, li)
+    wave = y_m * np.float32(2.0 * math.pi / 0.023)
+    wave += x_m * np.float32(140.0)
+    np.sin(wave, out=wave)
+    wave *= np.float32(4e-4)
+    wave += z_m
+    wave += np.float32(0.07) * y_m
+    column = x_m * inv_f
+    column += offset
+    np.floor(column, out=column)
+    golden = column * np.float32(0.618034)
+    stagger = golden - np.floor(golden, out=golden)
+    wave *= inv_f
+    wave += offset
+    wave += stagger
+    fz = wave.astype(np.int32).view(np.uint32)
+    fx = column.astype(np.int32).view(np.uint32)
+    hf = _hash32(fx, None, fz, seed ^ 0x5A5A5A5A)  # the same along the fibres (y)
+    hf >>= np.uint32(24)
+    return hf.astype(np.intp)
 
 
 @lru_cache(maxsize=16)
@@ -411,7 +482,10 @@ def _layer_force_n(
     push_m: FloatArray, gap_m: FloatArray, support_m: FloatArray, probe: ProbeGeometry, medium: Medium
 ) -> FloatArray:
     """Force of the tissue columns under the face for each candidate push past the pose."""
-    strain = np.maximum(push_m[:, None] - gap_m[None, :], 0.0) / support_m[None, :]
+    strain = push_m[:, None] - gap_m[None, :]
+    strain += np.abs(strain)  # 2 max(strain, 0), exactly (a scalar maximum is numpy's slow path)
+    strain *= 0.5
+    strain /= support_m[None, :]
     g = medium.soft_tissue_stiffening
     pressure = medium.soft_tissue_modulus_pa * np.expm1(g * strain) / g
     return np.asarray(pressure.sum(axis=1) * (probe.line_pitch_m * probe.elevation_m), dtype=np.float64)
@@ -443,10 +517,13 @@ def _compress(t_m: Float32Array, support_m: Float32Array, indent_m: Float32Array
     """Undeformed depth below the skin of the point now ``t_m`` below the face (eq. 7.1).
 
     Tissue between skin and support is squeezed uniformly (displacement zero at the bone,
-    the full indentation at the skin); the bone and what lies below move rigidly.
+    the full indentation at the skin); the bone and what lies below move rigidly.  (A masked
+    multiply over the rigid part: a few times faster than ``np.where`` of two full arrays.)
     """
     knee = support_m - indent_m
-    return np.where(t_m < knee, t_m * (support_m / knee), t_m + indent_m)
+    out = t_m + indent_m
+    np.multiply(t_m, support_m / knee, out=out, where=t_m < knee)
+    return out
 
 
 def _as_matrix(world_from_probe: object) -> FloatArray:
@@ -522,11 +599,28 @@ def _points(
     return out[0], out[1], out[2]
 
 
-def _take(arr: NDArray[_G], idx: NDArray[np.intp]) -> NDArray[_G]:
-    """``take_along_axis(arr, idx, axis=1)`` for 2-D arrays, by flat indexing."""
-    offsets = (np.arange(arr.shape[0], dtype=np.intp) * arr.shape[1])[:, None]
-    out: NDArray[_G] = arr.reshape(-1)[idx + offsets]
-    return out
+def _read_only(array: NDArray[_G]) -> NDArray[_G]:
+    """``array``, marked read-only: for tables cached across frames."""
+    array.flags.writeable = False
+    return array
+
+
+def _checked_labels(labels: _L, tissues: tuple[Tissue, ...], source: str) -> _L:
+    """``labels``, after checking that each is a row of ``tissues`` (later lookups skip the check)."""
+    if labels.size and (int(labels.min()) < 0 or int(labels.max()) >= len(tissues)):
+        raise ValueError(
+            f"{source}: tissue labels must be 0..{len(tissues) - 1} (rows of the tissue table), "
+            f"got {int(labels.min())}..{int(labels.max())}"
+        )
+    return labels
+
+
+def _lookup(table: NDArray[_G], index: NDArray[np.integer], out: NDArray[_G] | None = None) -> NDArray[_G]:
+    """``table[index]`` for indices in range by construction (hashed bits, checked labels, flat
+    sample numbers): ``np.take`` without its bounds check ('wrap' never wraps here), about a
+    third faster than the checked lookup."""
+    found: NDArray[_G] = np.take(table, index, mode="wrap", out=out)
+    return found
 
 
 #: Scanlines processed together: small enough for the temporaries to stay in cache, large
@@ -548,7 +642,6 @@ def scanline_properties(
         return _no_contact(probe, gap)
     du = probe.sample_spacing_m
     n_lines, n_samples = probe.n_lines, probe.n_samples
-    tab = _tables(medium.tissues, probe)
 
     # Undeformed tissue along each line from the skin down (sample k covers [k, k+1) du):
     # gives the support, the first bone within SUPPORT_DEPTH_M.
@@ -559,7 +652,8 @@ def scanline_properties(
     support = np.empty(n_lines)
     for sl in blocks:
         lab_s = medium.tissue_labels_xyz(*_points(origins[sl], dirs[sl], gap[sl, None] + centres[None, :]))
-        bone = tab.is_bone[lab_s[:, :n_support].astype(np.intp)]
+        lab_s = _checked_labels(lab_s, medium.tissues, "medium.tissue_labels_xyz")
+        bone = _is_bone(lab_s[:, :n_support], medium.tissues)
         support[sl] = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * du, SUPPORT_DEPTH_M)
         undeformed.append(lab_s)
     support = np.maximum(support, du)
@@ -574,16 +668,47 @@ def scanline_properties(
     if not coupled.any():
         return _no_contact(probe, gap)
 
+    # A push deeper than the grid allows for reads tissue below it: label that depth for all
+    # lines in one call (the blocks would each make one; they still check, see _display_block).
+    deepest = _compress(
+        _sample_grid(probe)[0][-1:][None, :] - gel.astype(np.float32)[:, None],
+        support.astype(np.float32)[:, None],
+        indent.astype(np.float32)[:, None],
+    )
+    need = int(np.floor(deepest.max() * np.float32(1.0 / du))) + 2  # one to spare for rounding
+    if need > centres.size:
+        extra = (np.arange(centres.size, need) + 0.5) * du
+        deeper = medium.tissue_labels_xyz(*_points(origins, dirs, gap[:, None] + extra[None, :]))
+        deeper = _checked_labels(deeper, medium.tissues, "medium.tissue_labels_xyz")
+        undeformed = [np.concatenate([lab_s, deeper[sl]], axis=1) for sl, lab_s in zip(blocks, undeformed, strict=True)]
+
     labels = np.empty((n_lines, n_samples), dtype=np.int8)
     speckle = np.empty((n_lines, n_samples), dtype=np.complex64)
     for sl, lab_s in zip(blocks, undeformed, strict=True):
-        labels[sl], speckle[sl] = _display_block(
-            medium, probe, origins[sl], dirs[sl], gap[sl], support[sl], indent[sl], gel[sl], lab_s
+        _display_block(
+            medium,
+            probe,
+            origins[sl],
+            dirs[sl],
+            gap[sl],
+            support[sl],
+            indent[sl],
+            gel[sl],
+            lab_s,
+            labels[sl],
+            speckle[sl],
         )
     labels[~coupled] = TissueId.AIR
     speckle[~coupled] = 0.0
     first = first_bone_index(labels, medium.tissues)
     return ScanlineProperties(labels, speckle, coupled, gap, support, indent, gel, first, True)
+
+
+@lru_cache(maxsize=16)
+def _sample_grid(probe: ProbeGeometry) -> tuple[Float32Array, FloatArray]:
+    """Physical path below the face per physical sample (float32), display sample numbers (float64)."""
+    steps = (np.arange(_physical_samples(probe)) * probe.sample_spacing_m).astype(np.float32)
+    return _read_only(steps), _read_only(np.arange(probe.n_samples, dtype=np.float64))
 
 
 def _display_block(
@@ -596,50 +721,72 @@ def _display_block(
     indent: FloatArray,
     gel: FloatArray,
     lab_s: LabelArray,
-) -> tuple[LabelArray, ComplexArray]:
-    """Tissue and scatter on the display grid for a block of lines (see :func:`scanline_properties`)."""
+    labels: LabelArray,
+    speckle: ComplexArray,
+) -> None:
+    """Tissue (``labels``) and scatter (``speckle``) on the display grid for a block of lines,
+    written into those rows of the frame (see :func:`scanline_properties`).
+
+    Gathers go through flat indices into the block (one ``take`` each, no per-call offsets),
+    and the time of flight is an integer prefix sum (see :class:`_Tables`).
+    """
     du = probe.sample_spacing_m
     n_lines, n_samples = origins.shape[0], probe.n_samples
-    n_phys = _physical_samples(probe)
     tab = _tables(medium.tissues, probe)
+    steps, display_index = _sample_grid(probe)
+    n_phys = steps.size
     sup32 = support.astype(np.float32)[:, None]
     ind32 = indent.astype(np.float32)[:, None]
     gel32 = gel.astype(np.float32)[:, None]
 
     # Physical path below the face -> undeformed depth -> the undeformed sample holding it.
-    steps = (np.arange(n_phys) * du).astype(np.float32)
     s_phys = _compress(steps[None, :] - gel32, sup32, ind32)
-    k_near = np.floor(s_phys * np.float32(1.0 / du)).astype(np.intp)
+    k_near = np.multiply(s_phys, np.float32(1.0 / du))
+    np.floor(k_near, out=k_near)
     need = int(k_near.max()) + 1
     if need > lab_s.shape[1]:
         extra = (np.arange(lab_s.shape[1], need) + 0.5) * du
-        lab_s = np.concatenate(
-            [lab_s, medium.tissue_labels_xyz(*_points(origins, dirs, gap[:, None] + extra[None, :]))], axis=1
-        )
-    lab_r = _take(lab_s, np.maximum(k_near, 0))
+        deeper = medium.tissue_labels_xyz(*_points(origins, dirs, gap[:, None] + extra[None, :]))
+        lab_s = np.concatenate([lab_s, _checked_labels(deeper, medium.tissues, "medium.tissue_labels_xyz")], axis=1)
+    # Flat sample numbers stay below 2**24, so they are exact in float32.  Gel above the skin
+    # (s < 0) reads some other sample (a wrapped lookup) and is relabelled right after.
+    k_near += (np.arange(n_lines, dtype=np.float32) * np.float32(lab_s.shape[1]))[:, None]
+    lab_r = _lookup(lab_s.reshape(-1), k_near.astype(np.int32))
     lab_r[s_phys < 0.0] = TissueId.GEL
 
     # Time of flight: display position (in samples) of each physical sample; display sample
-    # i shows the last physical sample that arrives no later than i.
-    lab_ri = lab_r.astype(np.intp)
-    slow = np.take(tab.slowness, lab_ri)
-    v = np.cumsum(slow, axis=1) - slow
-    b = np.ceil(v - 1e-9).astype(np.int64)
-    bins = np.minimum(b, n_samples) + (np.arange(n_lines, dtype=np.int64) * (n_samples + 1))[:, None]
-    counts = np.bincount(bins.ravel(), minlength=n_lines * (n_samples + 1)).reshape(n_lines, n_samples + 1)
-    idx = np.cumsum(counts[:, :n_samples], axis=1) - 1
-    labels_i = _take(lab_ri, idx)
-    labels = labels_i.astype(np.int8)
+    # i shows the last physical sample that arrives no later than i (arrival rounded up,
+    # less 1e-9 samples).  ``flat`` counts, for each display sample, the physical samples of
+    # the block that arrive by then (all of the earlier lines': they spill into one extra bin
+    # per line), which is the flat index of the one it shows.
+    one = 1 << tab.tof_bits
+    slow = _lookup(tab.slowness_fixed, lab_r)
+    arrival = np.cumsum(slow, axis=1)
+    arrival -= slow
+    bins = arrival + np.int64(one - 1 - round(1e-9 * one))
+    bins >>= tab.tof_bits
+    np.minimum(bins, n_samples, out=bins)
+    bins += (np.arange(n_lines, dtype=np.int64) * (n_samples + 1))[:, None]
+    counts = np.bincount(bins.reshape(-1), minlength=n_lines * (n_samples + 1))
+    counts[0] -= 1  # so that the running count is the index (sample 0 always arrives in bin 0)
+    flat = np.cumsum(counts).reshape(n_lines, n_samples + 1)[:, :n_samples]
+    _lookup(lab_r.reshape(-1), flat, out=labels)
 
     # Exact physical depth of each display sample, back to undeformed tissue coordinates.
-    frac = np.subtract(np.arange(n_samples)[None, :], _take(v, idx))
-    frac *= np.take(tab.speed_ratio, labels_i)
-    t_phys = ((idx + frac) * du).astype(np.float32) - gel32
+    labels_i = labels.astype(np.intp)
+    frac = _lookup(arrival.reshape(-1), flat).astype(np.float64)
+    frac *= 2.0**-tab.tof_bits
+    np.subtract(display_index, frac, out=frac)
+    frac *= _lookup(tab.speed_ratio, labels_i)
+    flat -= (np.arange(n_lines, dtype=np.int64) * n_phys)[:, None]  # now the sample within its line
+    frac += flat
+    frac *= du
+    t_phys = frac.astype(np.float32)
+    t_phys -= gel32
     s = _compress(t_phys, sup32, ind32)
     x, y, z = _points(origins, dirs, gap[:, None] + s)
-    speckle = speckle_field(x, y, z, labels_i, medium.tissues, medium.speckle_seed, probe)
-    speckle[t_phys < 0.0] = 0.0
-    return labels, speckle
+    # Nothing scatters in front of the skin (gel has no scatterers; this makes it exact).
+    _speckle(x, y, z, labels_i, medium.tissues, probe, medium.speckle_seed, keep=t_phys >= 0.0, out=speckle)
 
 
 # --------------------------------------------------------------------------- stage 2
@@ -656,14 +803,9 @@ def incidence_weights(first_bone: NDArray[np.intp], probe: ProbeGeometry) -> Flo
     pitch = probe.line_pitch_m
     depth = np.where(first_bone >= 0, first_bone * du, np.nan)
     n = depth.size
-    slope = np.full(n, np.nan)
-    for k in (3, 1):
-        lo = np.clip(np.arange(n) - k, 0, n - 1)
-        hi = np.clip(np.arange(n) + k, 0, n - 1)
-        central = (depth[hi] - depth[lo]) / ((hi - lo) * pitch)
-        slope = np.where(np.isnan(slope), central, slope)
-    right = np.clip(np.arange(n) + 1, 0, n - 1)
-    left = np.clip(np.arange(n) - 1, 0, n - 1)
+    (lo3, hi3, span3), (lo1, hi1, span1), left, right = _neighbour_lines(n, pitch)
+    slope = (depth[hi3] - depth[lo3]) / span3
+    slope = np.where(np.isnan(slope), (depth[hi1] - depth[lo1]) / span1, slope)
     one_sided = np.where(np.isnan(depth[right]), (depth - depth[left]) / pitch, (depth[right] - depth) / pitch)
     slope = np.where(np.isnan(slope), one_sided, slope)
     cos = 1.0 / np.sqrt(1.0 + np.nan_to_num(slope, nan=1e6) ** 2)
@@ -671,18 +813,47 @@ def incidence_weights(first_bone: NDArray[np.intp], probe: ProbeGeometry) -> Flo
     return np.asarray(d + (1.0 - d) * cos**probe.bone_specular_exponent, dtype=np.float32)
 
 
+#: Lines ``k`` to either side (clipped to the array) and the distance between them, in metres.
+_Span = tuple[NDArray[np.intp], NDArray[np.intp], FloatArray]
+
+
+@lru_cache(maxsize=16)
+def _neighbour_lines(n: int, pitch_m: float) -> tuple[_Span, _Span, NDArray[np.intp], NDArray[np.intp]]:
+    """Line indices for :func:`incidence_weights` (the same every frame): +-3 and +-1 lines,
+    then the left and right neighbours."""
+    line = np.arange(n)
+    spans = []
+    for k in (3, 1):
+        lo, hi = np.clip(line - k, 0, n - 1), np.clip(line + k, 0, n - 1)
+        spans.append((_read_only(lo), _read_only(hi), _read_only(np.asarray((hi - lo) * pitch_m, dtype=np.float64))))
+    return spans[0], spans[1], _read_only(np.clip(line - 1, 0, n - 1)), _read_only(np.clip(line + 1, 0, n - 1))
+
+
 def first_bone_index(labels: LabelArray, tissues: tuple[Tissue, ...]) -> NDArray[np.intp]:
     """Display sample where each line first enters bone, -1 where it never does."""
-    bone = np.array([t.is_bone for t in tissues])[labels.astype(np.intp)]
+    bone = _is_bone(labels, tissues)
     return np.asarray(np.where(bone.any(axis=-1), np.argmax(bone, axis=-1), -1), dtype=np.intp)
+
+
+def _is_bone(labels: LabelArray, tissues: tuple[Tissue, ...]) -> BoolArray:
+    """Whether each label is a bone tissue: one comparison when a single tissue is bone."""
+    bones = [k for k, t in enumerate(tissues) if t.is_bone]
+    if len(bones) == 1:
+        return np.equal(labels, bones[0])
+    return np.take(np.array([t.is_bone for t in tissues]), labels)
 
 
 def echo_amplitudes(props: ScanlineProperties, tissues: tuple[Tissue, ...], probe: ProbeGeometry) -> ComplexArray:
     """Stage 2: complex echo per display sample before the point-spread function."""
+    _checked_labels(props.labels, tissues, "props.labels")
     weights = incidence_weights(props.first_bone, probe)
     echo = np.empty(props.labels.shape, dtype=np.complex64)
+    spec = np.empty(props.labels.shape, dtype=np.float32)
     for sl in _line_blocks(props.labels.shape[0]):
-        echo[sl] = _echo_block(props.labels[sl], props.speckle[sl], props.first_bone[sl], weights[sl], tissues, probe)
+        _echo_block(
+            props.labels[sl], props.speckle[sl], props.first_bone[sl], weights[sl], tissues, probe, echo[sl], spec[sl]
+        )
+    _add_reverberation(echo, spec, probe)
     echo[~props.coupled] = 0.0
     return echo
 
@@ -694,8 +865,11 @@ def _echo_block(
     weights: Float32Array,
     tissues: tuple[Tissue, ...],
     probe: ProbeGeometry,
-) -> ComplexArray:
-    """:func:`echo_amplitudes` for a block of lines."""
+    echo: ComplexArray,
+    spec: Float32Array,
+) -> None:
+    """:func:`echo_amplitudes` for a block of lines, before reverberation: the echo and its
+    specular part, written into ``echo`` and ``spec``."""
     tab = _tables(tissues, probe)
     labels = labels_i8.astype(np.intp)
     # Interfaces from (label above, label) pairs; the face is coupled through gel.
@@ -704,50 +878,82 @@ def _echo_block(
     pair[:, 1:] = labels[:, :-1]
     pair *= len(tissues)
     pair += labels
-    rho = np.take(tab.pair_rho, pair)
-    tau = np.take(tab.pair_log_t, pair)
-    att = np.take(tab.atten_np, labels)
+    # What a sample needs of its pair in one lookup: reflection and transmission.
+    rho_t = _lookup(tab.pair_rho_t, pair)  # labels checked by the caller
+    rho, transmission = rho_t.real, rho_t.imag
     # Loss to reach sample i: attenuation of the samples above, transmission of the
-    # interfaces above (the interface at i itself only for what lies behind it).
-    step = tau - att
-    spec_loss = np.cumsum(step, axis=1)
-    spec_loss -= step
+    # interfaces above (the interface at i itself only for what lies behind it).  Summed
+    # exactly in fixed point: an integer prefix sum is several times faster than a float
+    # one, and more accurate than float32 running sums.
+    step_fixed = _lookup(tab.pair_step_fixed, pair)
+    above = np.cumsum(step_fixed, axis=1)
+    above -= step_fixed
+    spec_loss = above.astype(np.float32)
+    spec_loss *= np.float32(2.0**-_LOSS_BITS)
     np.exp(spec_loss, out=spec_loss)
 
-    spec = rho
-    spec *= spec_loss
+    np.multiply(rho, spec_loss, out=spec)
     hit = np.flatnonzero(first >= 0)
     spec[hit, first[hit]] *= weights[hit]
-    _, _, _, diffuse_norm = _psf(probe)
-    scale = np.take(tab.pair_t, pair)
-    scale *= spec_loss
-    scale *= np.float32(SCATTER_AMPLITUDE) * diffuse_norm[None, :]
-    echo = np.multiply(speckle, scale, out=np.empty_like(speckle))
-    np.add(echo, spec, out=echo)
+    scale = np.multiply(transmission, spec_loss, out=spec_loss)
+    scale *= _scatter_scale(probe)[None, :]
+    # Real factors and terms act on the (re, im) parts directly: no complex temporaries.
+    echo_parts, speckle_parts = echo.view(np.float32), speckle.view(np.float32)
+    echo_real = echo_parts[:, 0::2]
+    np.multiply(speckle_parts[:, 0::2], scale, out=echo_real)
+    np.multiply(speckle_parts[:, 1::2], scale, out=echo_parts[:, 1::2])
+    echo_real += spec
 
-    # Reverberation: extra round trips between the face and the strongest reflector.
-    # What reverberates is the echo of the strong reflector itself (seed 7.2.2: the bone patch
-    # shows again at twice its depth), so only specular echoes within a window of it are
-    # replicated, at (order + 1) times its depth.
+
+def _add_reverberation(echo: ComplexArray, spec: Float32Array, probe: ProbeGeometry) -> None:
+    """Extra round trips between the face and the strongest reflector, added to ``echo``.
+
+    What reverberates is the echo of the strong reflector itself (seed 7.2.2: the bone patch
+    shows again at twice its depth), so only specular echoes within a window of it are
+    replicated, at (order + 1) times its depth.  Everything goes through flat indices of the
+    few samples involved (about 60 a line): the rest of the frame is not touched.
+    """
     n_lines, n_samples = spec.shape
     k_min = math.ceil(_REVERB_MIN_DEPTH_M / probe.sample_spacing_m)
     strongest = np.argmax(np.abs(spec[:, k_min:]), axis=1) + k_min
-    rows = np.arange(n_lines)
-    a_b = spec[rows, strongest]
+    spec_flat = spec.reshape(-1)
+    line_start = (np.arange(n_lines) * n_samples)[:, None]
+    a_b = spec_flat[line_start[:, 0] + strongest]
     k_win = math.ceil(_REVERB_WINDOW_M / probe.sample_spacing_m)
-    offsets = np.arange(-k_win, k_win + 1)[None, :]
-    src = strongest[:, None] + offsets
+    src = strongest[:, None] + np.arange(-k_win, k_win + 1)[None, :]
     inside = (src >= 0) & (src < n_samples)
-    patch = np.where(inside, spec[rows[:, None], np.clip(src, 0, n_samples - 1)], np.float32(0.0))
+    patch = np.take(spec_flat, line_start + np.clip(src, 0, n_samples - 1))
+    patch[~inside] = 0.0
+    # Orders can land on the same samples (shallow reflectors): sum them first, as one term.
     reverb = np.zeros((n_lines, n_samples + 1), dtype=np.float32)  # last column collects overflow
+    reverb_flat = reverb.reshape(-1)
+    rows = (np.arange(n_lines) * (n_samples + 1))[:, None]
+    landed = []
     for order in range(1, probe.reverberation_orders + 1):
         gain = (np.float32(probe.transducer_reflection) * a_b) ** order
         dst = src + order * strongest[:, None]
-        dst = np.where(inside & (dst < n_samples), dst, n_samples)
+        valid = inside & (dst < n_samples)
+        dst = np.where(valid, dst, n_samples)
         # Distinct targets within a line (only the discarded overflow column repeats).
-        reverb[rows[:, None], dst] += patch * gain[:, None]
-    np.add(echo, reverb[:, :n_samples], out=echo)
-    return echo
+        target = rows + dst
+        total = np.take(reverb_flat, target)
+        total += patch * gain[:, None]
+        np.put(reverb_flat, target, total)
+        landed.append((line_start + dst)[valid])
+    if not landed:
+        return
+    # echo += reverb on the samples it reaches (elsewhere it adds 0); repeats write the same sum.
+    at = np.concatenate(landed)
+    real = echo.reshape(-1).view(np.float32)
+    summed = np.take(real, 2 * at)
+    summed += np.take(reverb_flat, at + at // n_samples)  # the overflow column shifts each row by one
+    np.put(real, 2 * at, summed)
+
+
+@lru_cache(maxsize=16)
+def _scatter_scale(probe: ProbeGeometry) -> Float32Array:
+    """Diffuse-scatter amplitude per display sample: ``SCATTER_AMPLITUDE`` over the PSF's diffuse norm."""
+    return _read_only(np.float32(SCATTER_AMPLITUDE) * _psf(probe)[3])
 
 
 # --------------------------------------------------------------------------- stage 3
@@ -795,7 +1001,8 @@ def _psf(probe: ProbeGeometry) -> tuple[Float32Array, Float32Array, ComplexArray
     k = np.arange(-kl, kl + 1)
     lateral = np.exp(-0.5 * (k[None, :] / sig_l[:, None]) ** 2)
     lateral /= lateral.sum(axis=1, keepdims=True)
-    n_fft = scipy.fft.next_fast_len(probe.n_lines + 2 * kl)
+    # Zero padding by the kernel's half width keeps the circular convolution off the lines.
+    n_fft = scipy.fft.next_fast_len(probe.n_lines + kl)
     circ = np.zeros((n_fft, probe.n_samples))
     circ[k % n_fft, :] = lateral.T
     transfer = scipy.fft.fft(circ, axis=0).astype(np.complex64)
@@ -804,16 +1011,35 @@ def _psf(probe: ProbeGeometry) -> tuple[Float32Array, Float32Array, ComplexArray
 
 
 def apply_psf(echo: ComplexArray, probe: ProbeGeometry) -> ComplexArray:
-    """Stage 3: axial pulse along each line, depth-dependent lateral beam across lines."""
+    """Stage 3: axial pulse along each line, depth-dependent lateral beam across lines.
+
+    The axial kernel is real, so it runs on the interleaved (re, im) float32 view: one real
+    multiply-add per tap and component (a complex product would first widen the weight to
+    complex), with zeros beyond the ends of each line.
+    """
     axial, _, transfer, _ = _psf(probe)
     ka = axial.size // 2
     n_lines, n_samples = echo.shape
-    padded = np.zeros((n_lines, n_samples + 2 * ka), dtype=np.complex64)
-    padded[:, ka : ka + n_samples] = echo
-    out = echo * axial[ka]
-    for m in range(1, ka + 1):
-        out += axial[ka + m] * (padded[:, ka + m : ka + m + n_samples] + padded[:, ka - m : ka - m + n_samples])
-    spectrum = scipy.fft.fft(out, n=transfer.shape[0], axis=0)
+    parts_all = np.ascontiguousarray(echo).view(np.float32)  # (n_lines, 2 n_samples)
+    out_all = np.empty_like(parts_all)
+    for sl in _line_blocks(n_lines):  # blocks of lines stay in cache across the taps
+        parts, out = parts_all[sl], out_all[sl]
+        np.multiply(parts, axial[ka], out=out)
+        pair = np.empty_like(parts)
+        for m in range(1, min(ka, n_samples // 2) + 1):
+            w = 2 * m  # m samples in the float view
+            np.add(parts[:, 2 * w :], parts[:, : -2 * w], out=pair[:, w:-w])  # x[i + m] + x[i - m]
+            pair[:, :w] = parts[:, w : 2 * w]  # x[i + m] + 0 before the line's start ...
+            pair[:, -w:] = parts[:, -2 * w : -w]  # ... x[i - m] + 0 past its end
+            pair *= axial[ka + m]
+            out += pair
+        for m in range(n_samples // 2 + 1, ka + 1):  # kernel longer than half a line: rare, plain
+            shifted = np.zeros_like(parts)
+            shifted[:, : -2 * m] += parts[:, 2 * m :]
+            shifted[:, 2 * m :] += parts[:, : -2 * m]
+            shifted *= axial[ka + m]
+            out += shifted
+    spectrum = scipy.fft.fft(out_all.view(np.complex64), n=transfer.shape[0], axis=0)
     spectrum *= transfer
     return np.asarray(scipy.fft.ifft(spectrum, axis=0, overwrite_x=True)[:n_lines], dtype=np.complex64)
 
@@ -838,11 +1064,27 @@ def time_gain(probe: ProbeGeometry) -> Float32Array:
     return np.asarray(10.0 ** ((db + probe.gain_db) / 20.0), dtype=np.float32)
 
 
+@lru_cache(maxsize=16)
+def _time_gain_cached(probe: ProbeGeometry) -> Float32Array:
+    """:func:`time_gain`, computed once per probe (read-only: shared between frames)."""
+    return _read_only(time_gain(probe))
+
+
 def log_compress(env: Float32Array, probe: ProbeGeometry) -> NDArray[np.uint8]:
     """Grey level of ``20 log10(env)`` over ``dynamic_range_db`` below full scale (1.0)."""
-    db = 20.0 * np.log10(np.maximum(env, np.float32(1e-12)))
-    grey = (db + np.float32(probe.dynamic_range_db)) * np.float32(255.0 / probe.dynamic_range_db)
-    return np.asarray(np.rint(np.clip(grey, 0.0, 255.0)), dtype=np.uint8)
+    return _log_compress_in_place(np.array(env, dtype=np.float32), probe)
+
+
+def _log_compress_in_place(env: Float32Array, probe: ProbeGeometry) -> NDArray[np.uint8]:
+    """:func:`log_compress`, overwriting ``env`` (float32) on the way: no temporaries."""
+    np.clip(env, np.float32(1e-12), np.float32(np.inf), out=env)  # max(env, 1e-12), on numpy's faster path
+    np.log10(env, out=env)
+    env *= np.float32(20.0)
+    env += np.float32(probe.dynamic_range_db)
+    env *= np.float32(255.0 / probe.dynamic_range_db)
+    np.clip(env, 0.0, 255.0, out=env)
+    np.rint(env, out=env)
+    return env.astype(np.uint8)
 
 
 def _electronic_noise(rng: np.random.Generator | None, shape: tuple[int, int], level: float) -> ComplexArray | None:
@@ -865,6 +1107,28 @@ def _electronic_noise(rng: np.random.Generator | None, shape: tuple[int, int], l
     part *= radius
     parts[..., 1] = part
     return out
+
+
+def _add_electronic_noise(iq: ComplexArray, rng: np.random.Generator | None, level: float, coupled: BoolArray) -> None:
+    """``iq += _electronic_noise(rng, iq.shape, level)`` on the coupled lines, without the
+    complex noise array: the same draws and arithmetic, added component by component."""
+    if rng is None or level <= 0.0:
+        return
+    shape = iq.shape
+    u = rng.random((2, *shape), dtype=np.float32)
+    radius = np.log1p(np.negative(u[0], out=u[0]), out=u[0])
+    radius *= np.float32(-level * level)
+    np.sqrt(radius, out=radius)
+    phase = u[1]
+    phase *= np.float32(2.0 * math.pi)
+    parts = iq.view(np.float32).reshape(*shape, 2)
+    rows = slice(None) if coupled.all() else coupled
+    part = np.cos(phase)
+    part *= radius
+    parts[rows, :, 0] += part[rows]
+    np.sin(phase, out=part)
+    part *= radius
+    parts[rows, :, 1] += part[rows]
 
 
 # --------------------------------------------------------------------------- frames
@@ -904,23 +1168,38 @@ def _assemble(
 ) -> Frame:
     first = props.first_bone
     band = round(probe.bone_label_thickness_m / probe.sample_spacing_m)
-    rows = np.arange(probe.n_samples)[None, :]
-    is_bone = np.array([t.is_bone for t in medium.tissues])[props.labels]
-    mask = is_bone & (rows >= first[:, None]) & (rows < first[:, None] + band) & (first[:, None] >= 0)
-    mask &= props.coupled[:, None]
+    # The mask is at most ``band`` samples per line: set those, in display layout, directly.
+    mask = np.zeros((probe.n_samples, probe.n_lines), dtype=bool)
+    lines = np.flatnonzero((first >= 0) & props.coupled)
+    if lines.size and band > 0:
+        rows = first[lines, None] + np.arange(band)[None, :]
+        cols = np.broadcast_to(lines[:, None], rows.shape)
+        keep = rows < probe.n_samples
+        rows, cols = rows[keep], cols[keep]
+        is_bone = np.array([t.is_bone for t in medium.tissues])
+        mask[rows, cols] = is_bone[props.labels[cols, rows]]
     centre = _as_matrix(world_from_probe)[:3, 3]
     present, level = medium.vertebra_at(float(centre[0]), float(centre[1]))
     return Frame(
-        bmode=np.ascontiguousarray(bmode_lines.T),
+        bmode=_transposed(bmode_lines),
         pixel_spacing_m=(probe.sample_spacing_m, probe.line_pitch_m),
-        bone_mask=np.ascontiguousarray(mask.T),
-        labels=np.ascontiguousarray(props.labels.T),
+        bone_mask=mask,
+        labels=_transposed(props.labels),
         vertebra_present=present,
         level=level,
         coupled=props.coupled,
         indentation_m=props.indentation_m,
         in_contact=props.in_contact and bool(props.coupled.any()),
     )
+
+
+def _transposed(lines: NDArray[_G]) -> NDArray[_G]:
+    """``lines.T`` as a C-ordered array, copied a block of lines at a time: the block stays in
+    cache, which makes byte-sized images about twice as fast to transpose."""
+    out: NDArray[_G] = np.empty(lines.shape[::-1], dtype=lines.dtype)
+    for sl in _line_blocks(lines.shape[0]):
+        out[:, sl] = lines[sl].T
+    return out
 
 
 def render_frame(
@@ -938,14 +1217,10 @@ def render_frame(
     """
     props = scanline_properties(medium, world_from_probe, probe, force_n=force_n)
     iq = apply_psf(echo_amplitudes(props, medium.tissues, probe), probe)
-    noise = _electronic_noise(noise_rng, iq.shape, NOISE_LEVEL)
-    if noise is not None:
-        if props.coupled.all():
-            iq += noise
-        else:
-            iq[props.coupled] += noise[props.coupled]
-    env = envelope(iq) * time_gain(probe)[None, :]
-    return _assemble(medium, world_from_probe, probe, props, log_compress(env, probe))
+    _add_electronic_noise(iq, noise_rng, NOISE_LEVEL, props.coupled)
+    env = envelope(iq)
+    env *= _time_gain_cached(probe)[None, :]
+    return _assemble(medium, world_from_probe, probe, props, _log_compress_in_place(env, probe))
 
 
 # --------------------------------------------------------------------------- reference
