@@ -48,8 +48,15 @@ def cross(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def quat_to_matrix(quat_xyzw: ArrayLike) -> FloatArray:
-    """Rotation matrix of a (normalised here) quaternion in PyBullet's x, y, z, w order."""
-    x, y, z, w = as_vector(quat_xyzw, 4, "quat_xyzw")
+    """Rotation matrix of a (normalised here) quaternion in PyBullet's x, y, z, w order.
+
+    Plain tuples and lists of four (what PyBullet returns, every physics step) skip the array
+    round trip; the arithmetic is the same either way.
+    """
+    if isinstance(quat_xyzw, tuple | list) and len(quat_xyzw) == 4:
+        x, y, z, w = (float(v) for v in quat_xyzw)
+    else:
+        x, y, z, w = as_vector(quat_xyzw, 4, "quat_xyzw").tolist()
     norm = math.sqrt(x * x + y * y + z * z + w * w)
     if not norm > 0.0:
         raise ValueError("quaternion has zero or NaN norm")
@@ -64,35 +71,50 @@ def quat_to_matrix(quat_xyzw: ArrayLike) -> FloatArray:
     )
 
 
-def matrix_to_quat(rotation: FloatArray) -> FloatArray:
-    """Quaternion (x, y, z, w, with w >= 0) of a rotation matrix (Shepperd's method)."""
-    m = rotation
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
+def _quat_of_rows(rows: list[list[float]]) -> tuple[float, float, float, float]:
+    """Shepperd's method on a rotation matrix given as nested lists: plain floats, no arrays."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = rows
+    trace = m00 + m11 + m22
     if trace > 0.0:
         s = 2.0 * math.sqrt(trace + 1.0)
-        quat = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        quat = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        quat = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        x, y, z, w = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        x, y, z, w = 0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        x, y, z, w = (m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s
     else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        quat = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-    out = np.array(quat, dtype=np.float64)
-    out /= np.linalg.norm(out)
-    return -out if out[3] < 0.0 else out
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        x, y, z, w = (m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0.0:
+        norm = -norm
+    return x / norm, y / norm, z / norm, w / norm
+
+
+def matrix_to_quat(rotation: FloatArray) -> FloatArray:
+    """Quaternion (x, y, z, w, with w >= 0) of a rotation matrix (Shepperd's method)."""
+    return np.array(_quat_of_rows(np.asarray(rotation, dtype=np.float64).tolist()), dtype=np.float64)
+
+
+def rotation_vector_of_rows(rows: list[list[float]]) -> tuple[float, float, float]:
+    """Log map of a rotation given as nested lists (``matrix.tolist()``), in plain floats.
+
+    The per-tick form of :func:`rotation_vector`: the controller and the safety limiter each
+    need one every control tick, where array round trips would cost more than the maths.
+    """
+    x, y, z, w = _quat_of_rows(rows)
+    sin_half = math.sqrt(x * x + y * y + z * z)
+    if sin_half < 1e-12:
+        return 0.0, 0.0, 0.0
+    scale = 2.0 * math.atan2(sin_half, w) / sin_half
+    return x * scale, y * scale, z * scale
 
 
 def rotation_vector(rotation: FloatArray) -> FloatArray:
     """Log map: axis * angle (rad, in [0, pi]) of a rotation matrix."""
-    quat = matrix_to_quat(rotation)
-    sin_half = float(np.linalg.norm(quat[:3]))
-    if sin_half < 1e-12:
-        return np.zeros(3)
-    angle = 2.0 * math.atan2(sin_half, float(quat[3]))
-    return np.asarray(quat[:3] * (angle / sin_half), dtype=np.float64)
+    return np.array(rotation_vector_of_rows(np.asarray(rotation, dtype=np.float64).tolist()), dtype=np.float64)
 
 
 def rotation_from_vector(rotvec: ArrayLike) -> FloatArray:
@@ -370,13 +392,42 @@ class ControlOutput:
     force_integral_n: float
 
 
+Vec3 = tuple[float, float, float]
+
+
+def _to_probe(rows: list[list[float]], v: Vec3 | list[float]) -> Vec3:
+    """``R^T v`` for a rotation given as nested lists: world frame into the probe frame."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rows
+    x, y, z = v
+    return r00 * x + r10 * y + r20 * z, r01 * x + r11 * y + r21 * z, r02 * x + r12 * y + r22 * z
+
+
+def _to_world(rows: list[list[float]], v: Vec3 | list[float]) -> Vec3:
+    """``R v`` for a rotation given as nested lists: probe frame into the world frame."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rows
+    x, y, z = v
+    return r00 * x + r01 * y + r02 * z, r10 * x + r11 * y + r12 * z, r20 * x + r21 * y + r22 * z
+
+
 @dataclass
 class HybridForceImpedanceController:
-    """Holds the only controller state, the force integral, and applies the laws above."""
+    """Holds the only controller state, the force integral, and applies the laws above.
+
+    :meth:`compute` runs every control tick (1 kHz), so it does the 3- and 6-vector maths in
+    plain floats (a numpy call costs about a microsecond whatever its size) and keeps numpy
+    for the 7-joint linear algebra; the laws are those of the functions above.
+    """
 
     config: ControllerConfig
     rest_joint_positions_rad: FloatArray
     force_integral_n: float = field(default=0.0)
+
+    def __post_init__(self) -> None:
+        cfg = self.config
+        self._stiffness_6 = cfg.stiffness_6.tolist()
+        self._damping_6 = cfg.damping_6.tolist()
+        self._torque_max_nm = np.asarray(cfg.joint_torque_limits_nm, dtype=np.float64)
+        self._torque_min_nm = -self._torque_max_nm
 
     def reset(self) -> None:
         self.force_integral_n = 0.0
@@ -384,27 +435,40 @@ class HybridForceImpedanceController:
     def compute(self, state: RobotState, reference: ControlReference) -> ControlOutput:
         cfg = self.config
         rot = state.world_from_probe.rotation
-        rot_t = rot.T
-        pos_err = rot_t @ (state.world_from_probe.position_m - reference.world_from_probe.position_m)
-        rot_err = rot_t @ orientation_error(rot, reference.world_from_probe.rotation)
-        lin_vel = rot_t @ state.probe_twist_world[:3]
-        ang_vel = rot_t @ state.probe_twist_world[3:]
-        vel_err = lin_vel - rot_t @ reference.velocity_world_mps
-        wrench = impedance_wrench(
-            np.concatenate([pos_err, rot_err]),
-            np.concatenate([vel_err, ang_vel]),
-            cfg.stiffness_6,
-            cfg.damping_6,
-        )
+        rows = rot.tolist()
+        position = state.world_from_probe.position_m.tolist()
+        target = reference.world_from_probe.position_m.tolist()
+        twist = state.probe_twist_world.tolist()
+        pos_err = _to_probe(rows, [p - t for p, t in zip(position, target, strict=True)])
+        rot_err = _to_probe(rows, rotation_vector_of_rows((rot @ reference.world_from_probe.rotation.T).tolist()))
+        lin_vel = _to_probe(rows, twist[:3])
+        ang_vel = _to_probe(rows, twist[3:])
+        ref_vel = _to_probe(rows, reference.velocity_world_mps.tolist())
+        vel_err = [v - r for v, r in zip(lin_vel, ref_vel, strict=True)]
+        # impedance_wrench: -K e - D e_dot, probe frame
+        k, dmp = self._stiffness_6, self._damping_6
+        pose_err = (*pos_err, *rot_err)
+        twist_err = (*vel_err, *ang_vel)
+        wrench = [-k[i] * pose_err[i] - dmp[i] * twist_err[i] for i in range(6)]
         speed_limit = cfg.speed_limit_mps
         if reference.speed_limit_mps is not None:
             speed_limit = min(speed_limit, reference.speed_limit_mps)
-        brake = speed_brake_force(lin_vel, speed_limit, cfg.speed_brake_n_s_per_m)
-        wrench[:2] += brake[:2]  # along the axis: inside the force law, or below when impedance
-        inertia = task_inertia(state.jacobian, state.mass_matrix)
+        # speed_brake_force: extra damping on the speed above the limit
+        vx, vy, vz = lin_vel
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        brake = (0.0, 0.0, 0.0)
+        if speed > speed_limit:
+            gain = -cfg.speed_brake_n_s_per_m * (speed - speed_limit)
+            brake = (gain * vx / speed, gain * vy / speed, gain * vz / speed)
+        wrench[0] += brake[0]  # along the axis: inside the force law, or below when impedance
+        wrench[1] += brake[1]
+        jac, mass = state.jacobian, state.mass_matrix
+        h_inv_jt = np.linalg.solve(mass, jac.T)  # H^-1 J^T, shared by the inertia and the projector
+        inertia = np.linalg.inv(jac @ h_inv_jt)  # task_inertia
         if reference.acceleration_world_mps2 is not None:
-            inertial_world = inertia @ np.concatenate([reference.acceleration_world_mps2, np.zeros(3)])
-            wrench += np.concatenate([rot_t @ inertial_world[:3], rot_t @ inertial_world[3:]])
+            inertial_world = (inertia[:, :3] @ reference.acceleration_world_mps2).tolist()
+            inertial = (*_to_probe(rows, inertial_world[:3]), *_to_probe(rows, inertial_world[3:]))
+            wrench = [w + f for w, f in zip(wrench, inertial, strict=True)]
         if reference.force_axis_active:
             error_n = reference.force_setpoint_n - state.measured_push_force_n
             pi_n, self.force_integral_n = force_pi(
@@ -418,7 +482,7 @@ class HybridForceImpedanceController:
             push_n = axis_force_command(
                 reference.force_setpoint_n,
                 pi_n,
-                float(lin_vel[2]),
+                vz,
                 damping_n_s_per_m=cfg.force_damping_n_s_per_m,
                 speed_limit_mps=speed_limit,
                 brake_n_s_per_m=cfg.speed_brake_n_s_per_m,
@@ -427,21 +491,17 @@ class HybridForceImpedanceController:
             )
         else:
             self.force_integral_n = 0.0
-            push_n = float(wrench[2] + brake[2]) + reference.feedforward_force_n
+            push_n = (wrench[2] + brake[2]) + reference.feedforward_force_n
             push_n = min(max(push_n, -cfg.max_push_force_n), cfg.max_push_force_n)
         wrench[2] = push_n
-        wrench_world = np.concatenate([rot @ wrench[:3], rot @ wrench[3:]])
+        wrench_world = np.array((*_to_world(rows, wrench[:3]), *_to_world(rows, wrench[3:])), dtype=np.float64)
         null_tau = (
             cfg.nullspace_stiffness_nm_per_rad * (self.rest_joint_positions_rad - state.joint_positions_rad)
             - cfg.nullspace_damping_nm_s_per_rad * state.joint_velocities_rad_s
         )
-        tau = joint_torques(
-            state.jacobian,
-            state.mass_matrix,
-            state.bias_torques_nm,
-            wrench_world,
-            null_tau,
-            np.asarray(cfg.joint_torque_limits_nm, dtype=np.float64),
-            nullspace_projector(state.jacobian, state.mass_matrix, inertia),
-        )
-        return ControlOutput(tau, wrench, push_n, self.force_integral_n)
+        # joint_torques with the projector applied without forming it:
+        # N^T tau_0 = tau_0 - J^T (H^-1 J^T Lambda)^T tau_0.
+        task_null = inertia.T @ (h_inv_jt.T @ null_tau)
+        tau = jac.T @ (wrench_world - task_null) + state.bias_torques_nm + null_tau
+        tau = np.minimum(np.maximum(tau, self._torque_min_nm), self._torque_max_nm)
+        return ControlOutput(tau, np.array(wrench, dtype=np.float64), push_n, self.force_integral_n)

@@ -35,7 +35,6 @@ from simrig.controller import (
     HybridForceImpedanceController,
     Pose,
     RobotState,
-    cross,
     quat_to_matrix,
 )
 from simrig.safety import (
@@ -138,6 +137,22 @@ class ProbeWrench:
     torque_nm: FloatArray
 
 
+@dataclass(frozen=True, eq=False)
+class _Kinematics:
+    """Everything read from PyBullet after a physics step, computed once and shared by the skin
+    contact, the control tick and the sensor (each used to derive its own copy)."""
+
+    q_rad: FloatArray
+    qd_rad_s: FloatArray
+    world_from_probe: Pose
+    patient_from_probe: Pose
+    jacobian: FloatArray  # 6 x 7 at the probe tip, linear rows first
+    twist_world: FloatArray  # (linear m/s, angular rad/s) of the tip
+    linear_velocity_patient_mps: FloatArray
+    angular_velocity_patient_rad_s: FloatArray
+    sensor_reading: tuple[float, ...]  # flange joint reaction wrench (child frame, about its CoM)
+
+
 def _probe_urdf(probe: ProbeConfig) -> str:
     """The pybullet_data iiwa URDF with absolute mesh paths and the probe on a fixed joint."""
     base = os.path.join(pybullet_data.getDataPath(), "kuka_iiwa")
@@ -189,7 +204,9 @@ class RobotSim:
         self._tip_local = np.array([0.0, 0.0, probe.tip_from_flange_m])
         self._com_local = np.asarray(probe.com_from_flange_m, dtype=np.float64)
         self._jac_point = (self._tip_local - self._com_local).tolist()
+        self._tip_from_com_m = (self._tip_local - self._com_local).tolist()
         self._gravity_world = np.array([0.0, 0.0, -probe.mass_kg * cfg.gravity_mps2])
+        self._state_joints = [*range(ARM_JOINTS), PROBE_LINK]  # the arm plus the sensor joint
         self._face = face_samples_probe_m(cfg.contact)
         self._client = pb.connect(pb.DIRECT)
         if self._client < 0:
@@ -342,8 +359,8 @@ class RobotSim:
         return self._world_from_patient
 
     def joint_state(self) -> JointState:
-        q, qd = self._kin[0], self._kin[1]
-        return JointState(q.copy(), qd.copy(), self._torques.copy())
+        kin = self._kin
+        return JointState(kin.q_rad.copy(), kin.qd_rad_s.copy(), self._torques.copy())
 
     def world_from_probe(self) -> Pose:
         """Probe tip frame in the world (z along the probe axis, out of the face)."""
@@ -356,9 +373,8 @@ class RobotSim:
 
     def probe_twist_patient(self) -> FloatArray:
         """(linear m/s, angular rad/s) of the probe tip in the patient frame."""
-        twist = self._kin[4]
-        rot = self._patient_from_world.rotation
-        return np.concatenate([rot @ twist[:3], rot @ twist[3:]])
+        kin = self._kin
+        return np.concatenate([kin.linear_velocity_patient_mps, kin.angular_velocity_patient_rad_s])
 
     def probe_wrench(self) -> ProbeWrench:
         return self._wrench
@@ -385,16 +401,31 @@ class RobotSim:
 
     # ------------------------------------------------------------------ internals
 
-    def _kinematics(self) -> tuple[FloatArray, FloatArray, Pose, FloatArray, FloatArray]:
+    def _kinematics(self) -> _Kinematics:
+        """One read of the robot per physics step: joint states (the sensor joint included),
+        the probe link pose and the tip Jacobian; derived frames and velocities once."""
         cid, robot = self._client, self._robot
-        states = pb.getJointStates(robot, self._joints, physicsClientId=cid)
-        q = [s[0] for s in states]
-        qd = [s[1] for s in states]
+        states = pb.getJointStates(robot, self._state_joints, physicsClientId=cid)
+        arm = states[:ARM_JOINTS]
+        q = [s[0] for s in arm]
+        qd = [s[1] for s in arm]
         world_from_probe = self.world_from_probe()
         lin, ang = pb.calculateJacobian(robot, PROBE_LINK, self._jac_point, q, qd, self._zeros, physicsClientId=cid)
-        jacobian = np.vstack([np.asarray(lin), np.asarray(ang)])
-        qd_arr = np.asarray(qd, dtype=np.float64)
-        return np.asarray(q, dtype=np.float64), qd_arr, world_from_probe, jacobian, jacobian @ qd_arr
+        jacobian = np.array((*lin, *ang), dtype=np.float64)
+        qd_arr = np.array(qd, dtype=np.float64)
+        twist = jacobian @ qd_arr
+        rot = self._patient_from_world.rotation
+        return _Kinematics(
+            q_rad=np.array(q, dtype=np.float64),
+            qd_rad_s=qd_arr,
+            world_from_probe=world_from_probe,
+            patient_from_probe=self._patient_from_world @ world_from_probe,
+            jacobian=jacobian,
+            twist_world=twist,
+            linear_velocity_patient_mps=rot @ twist[:3],
+            angular_velocity_patient_rad_s=rot @ twist[3:],
+            sensor_reading=tuple(states[ARM_JOINTS][2]),
+        )
 
     def _physics_step(self) -> None:
         cid, robot = self._client, self._robot
@@ -411,26 +442,30 @@ class RobotSim:
             self._wrench = self._read_sensor()
 
     def _read_sensor(self) -> ProbeWrench:
-        reading = np.asarray(
-            pb.getJointState(self._robot, PROBE_LINK, physicsClientId=self._client)[2],
-            dtype=np.float64,
-        )
-        rot = self._kin[2].rotation
-        weight_local = rot.T @ self._gravity_world
-        external = -reading[:3] - weight_local  # non-gravity force on the probe
-        moment_tip = -reading[3:] + cross(self._com_local - self._tip_local, external)
-        return ProbeWrench(self.sim_time_ns, -external, -moment_tip)
+        """The tip wrench from the flange reading taken with this step's kinematics, in floats."""
+        fx, fy, fz, mx, my, mz = self._kin.sensor_reading
+        rows = self._kin.world_from_probe.rotation.tolist()
+        g = self._gravity_world.tolist()
+        # weight in the probe frame (R^T g), then the non-gravity force on the probe
+        ex = -fx - (rows[0][0] * g[0] + rows[1][0] * g[1] + rows[2][0] * g[2])
+        ey = -fy - (rows[0][1] * g[0] + rows[1][1] * g[1] + rows[2][1] * g[2])
+        ez = -fz - (rows[0][2] * g[0] + rows[1][2] * g[1] + rows[2][2] * g[2])
+        # moment about the tip: -reading + (com - tip) x external
+        cx, cy, cz = (-c for c in self._tip_from_com_m)
+        tx = -mx + (cy * ez - cz * ey)
+        ty = -my + (cz * ex - cx * ez)
+        tz = -mz + (cx * ey - cy * ex)
+        return ProbeWrench(self.sim_time_ns, np.array([-ex, -ey, -ez]), np.array([-tx, -ty, -tz]))
 
     def _apply_contact(self) -> None:
         if self.surface is None:
             return
-        world_from_probe, twist = self._kin[2], self._kin[4]
-        rot = self._patient_from_world.rotation
+        kin = self._kin
         self._contact = tissue_contact(
             self.surface,
-            self._patient_from_world @ world_from_probe,
-            rot @ twist[:3],
-            rot @ twist[3:],
+            kin.patient_from_probe,
+            kin.linear_velocity_patient_mps,
+            kin.angular_velocity_patient_rad_s,
             self.config.contact,
             self._face,
         )
@@ -447,14 +482,11 @@ class RobotSim:
 
     def _control_tick(self) -> None:
         cid, robot = self._client, self._robot
-        q, qd, world_from_probe, jacobian, twist = self._kin
+        kin = self._kin
+        q, qd = kin.q_rad, kin.qd_rad_s
         now = self.sim_time_ns
-        decision = self._safety.update(
-            now,
-            self._patient_from_world @ world_from_probe,
-            float(self._wrench.force_n[2]),
-            self._wrench.stamp_ns,
-        )
+        push_n = float(self._wrench.force_n[2])
+        decision = self._safety.update(now, kin.patient_from_probe, push_n, self._wrench.stamp_ns)
         self._events.extend(decision.events)
         q_list, qd_list = q.tolist(), qd.tolist()
         mass = np.asarray(pb.calculateMassMatrix(robot, q_list, physicsClientId=cid))
@@ -472,12 +504,12 @@ class RobotSim:
         state = RobotState(
             joint_positions_rad=q,
             joint_velocities_rad_s=qd,
-            world_from_probe=world_from_probe,
-            probe_twist_world=twist,
-            jacobian=jacobian,
+            world_from_probe=kin.world_from_probe,
+            probe_twist_world=kin.twist_world,
+            jacobian=kin.jacobian,
             mass_matrix=mass,
             bias_torques_nm=bias,
-            measured_push_force_n=float(self._wrench.force_n[2]),
+            measured_push_force_n=push_n,
         )
         self._output = self._controller.compute(state, reference)
         self._torques = self._output.joint_torques_nm

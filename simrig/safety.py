@@ -26,15 +26,17 @@ Rules:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from simrig.controller import Pose, quat_to_matrix, rotation_from_vector, rotation_vector
+from simrig.controller import Pose, quat_to_matrix, rotation_from_vector, rotation_vector_of_rows
 
 FloatArray = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
 
 
 class SafetyMode(StrEnum):
@@ -219,6 +221,38 @@ def limit_position_step(reference_m: FloatArray, target_m: FloatArray, max_step_
     return np.asarray(reference_m + delta * (max_step_m / distance), dtype=np.float64)
 
 
+def _motion_step(
+    reference_m: Sequence[float],
+    velocity_mps: Sequence[float],
+    target_m: Sequence[float],
+    max_speed_mps: float,
+    max_acceleration_mps2: float,
+    dt_s: float,
+) -> tuple[Vec3, Vec3]:
+    """:func:`limit_motion_step` in plain floats: it runs twice per control tick on 3-vectors."""
+    rx, ry, rz = reference_m
+    vx, vy, vz = velocity_mps
+    dx, dy, dz = target_m[0] - rx, target_m[1] - ry, target_m[2] - rz
+    distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+    wx = wy = wz = 0.0
+    if distance > 1e-12:
+        speed = min(max_speed_mps, math.sqrt(2.0 * max_acceleration_mps2 * distance), distance / dt_s)
+        scale = speed / distance
+        wx, wy, wz = dx * scale, dy * scale, dz * scale
+    cx, cy, cz = wx - vx, wy - vy, wz - vz
+    change_norm = math.sqrt(cx * cx + cy * cy + cz * cz)
+    max_change = max_acceleration_mps2 * dt_s
+    if change_norm > max_change:
+        scale = max_change / change_norm
+        cx, cy, cz = cx * scale, cy * scale, cz * scale
+    vx, vy, vz = vx + cx, vy + cy, vz + cz
+    speed_now = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if speed_now > max_speed_mps:
+        scale = max_speed_mps / speed_now
+        vx, vy, vz = vx * scale, vy * scale, vz * scale
+    return (rx + vx * dt_s, ry + vy * dt_s, rz + vz * dt_s), (vx, vy, vz)
+
+
 def limit_motion_step(
     reference_m: FloatArray,
     velocity_mps: FloatArray,
@@ -234,31 +268,25 @@ def limit_motion_step(
     time (``sqrt(2 a d)``), land this step (``d / dt``) and obey ``max_speed_mps``; the actual
     velocity moves toward it by at most ``a dt``.  Returns the new reference and velocity.
     """
-    delta = target_m - reference_m
-    distance = float(np.linalg.norm(delta))
-    wanted = np.zeros(3)
-    if distance > 1e-12:
-        speed = min(max_speed_mps, math.sqrt(2.0 * max_acceleration_mps2 * distance), distance / dt_s)
-        wanted = delta * (speed / distance)
-    change = wanted - velocity_mps
-    change_norm = float(np.linalg.norm(change))
-    max_change = max_acceleration_mps2 * dt_s
-    if change_norm > max_change:
-        change = change * (max_change / change_norm)
-    velocity = velocity_mps + change
-    speed_now = float(np.linalg.norm(velocity))
-    if speed_now > max_speed_mps:
-        velocity = velocity * (max_speed_mps / speed_now)
-    return np.asarray(reference_m + velocity * dt_s, dtype=np.float64), np.asarray(velocity, dtype=np.float64)
+    position, velocity = _motion_step(
+        np.asarray(reference_m, dtype=np.float64).tolist(),
+        np.asarray(velocity_mps, dtype=np.float64).tolist(),
+        np.asarray(target_m, dtype=np.float64).tolist(),
+        max_speed_mps,
+        max_acceleration_mps2,
+        dt_s,
+    )
+    return np.array(position, dtype=np.float64), np.array(velocity, dtype=np.float64)
 
 
 def limit_rotation_step(reference: FloatArray, target: FloatArray, max_step_rad: float) -> FloatArray:
     """Rotate ``reference`` toward ``target`` by at most ``max_step_rad`` (geodesic)."""
-    rotvec = rotation_vector(target @ reference.T)
-    angle = float(np.linalg.norm(rotvec))
+    rx, ry, rz = rotation_vector_of_rows((target @ reference.T).tolist())
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
     if angle <= max_step_rad:
         return np.asarray(target, dtype=np.float64).copy()
-    return rotation_from_vector(rotvec * (max_step_rad / angle)) @ reference
+    scale = max_step_rad / angle
+    return rotation_from_vector((rx * scale, ry * scale, rz * scale)) @ reference
 
 
 def clamp_force_n(force_n: float, max_force_n: float) -> float:
@@ -269,6 +297,16 @@ def clamp_force_n(force_n: float, max_force_n: float) -> float:
 def limit_force_step(previous_n: float, target_n: float, max_step_n: float) -> float:
     """Slew-rate limit of the force setpoint: move at most ``max_step_n`` toward the target."""
     return previous_n + min(max(target_n - previous_n, -max_step_n), max_step_n)
+
+
+def _dot(a: Sequence[float], b: Sequence[float]) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _slide_along(point_m: Sequence[float], onto_m: Sequence[float], axis: Sequence[float]) -> Vec3:
+    """``point`` moved along the unit ``axis`` to the level of ``onto`` (plain floats)."""
+    shift = (onto_m[0] - point_m[0]) * axis[0] + (onto_m[1] - point_m[1]) * axis[1] + (onto_m[2] - point_m[2]) * axis[2]
+    return point_m[0] + shift * axis[0], point_m[1] + shift * axis[1], point_m[2] + shift * axis[2]
 
 
 # --------------------------------------------------------------------------- supervisor
@@ -290,6 +328,7 @@ class SafetySupervisor:
     def reset(self) -> None:
         """Forget commands and latched faults (lost contact, retraction); back to IDLE."""
         self._command: ProbeCommand | None = None
+        self._command_rotation = np.eye(3)
         self._refusal: Refusal | None = None
         self._mode = SafetyMode.IDLE
         self._hold_reason: str | None = "no command yet"
@@ -313,6 +352,7 @@ class SafetySupervisor:
             self._last_stamp_ns = command.stamp_ns  # the commander is alive
         if refusal is None:
             self._command = command
+            self._command_rotation = quat_to_matrix(command.quat_patient_xyzw)  # once, not per tick
             self._refusal = None
         else:
             self._refusal = refusal
@@ -469,30 +509,31 @@ class SafetySupervisor:
             self._force_setpoint_n = self._hold_feedforward_n if self._mode is SafetyMode.HOLD else 0.0
             events.append(SafetyEvent(now_ns, "track", "following commands"))
         previous = self._reference
-        target_rot = quat_to_matrix(command.quat_patient_xyzw)
-        target_pos = command.position_patient_m
-        previous_pos = previous.position_m
+        target_pos: Sequence[float] = command.position_patient_m.tolist()
+        previous_pos: Sequence[float] = previous.position_m.tolist()
+        velocity_now: Sequence[float] = self._reference_velocity.tolist()
         force_active = command.force_n > 0.0
         if force_active:
             # The axial position is the force loop's business: limit only the lateral motion and
             # let the reference sit wherever the probe is along its axis.  The reference's own
             # axis, not the probe's: a tilting probe must not drag the reference sideways.
-            axis = previous.rotation[:, 2]
-            target_pos = target_pos + float((patient_from_probe.position_m - target_pos) @ axis) * axis
-            previous_pos = previous_pos + float((patient_from_probe.position_m - previous_pos) @ axis) * axis
-            self._reference_velocity = self._reference_velocity - float(self._reference_velocity @ axis) * axis
-        position, self._reference_velocity = limit_motion_step(
-            previous_pos,
-            self._reference_velocity,
-            target_pos,
-            max_speed_mps=cfg.reference_speed_mps,
-            max_acceleration_mps2=cfg.max_acceleration_mps2,
-            dt_s=self.dt_s,
+            axis = previous.rotation[:, 2].tolist()
+            probe_pos = patient_from_probe.position_m.tolist()
+            target_pos = _slide_along(target_pos, probe_pos, axis)
+            previous_pos = _slide_along(previous_pos, probe_pos, axis)
+            along = _dot(velocity_now, axis)
+            velocity_now = [v - along * a for v, a in zip(velocity_now, axis, strict=True)]
+        cruise_mps = cfg.reference_speed_mps
+        position, velocity = _motion_step(
+            previous_pos, velocity_now, target_pos, cruise_mps, cfg.max_acceleration_mps2, self.dt_s
         )
-        rotation = limit_rotation_step(previous.rotation, target_rot, cfg.max_angular_speed_rad_s * self.dt_s)
-        velocity = self._reference_velocity.copy()
-        acceleration = self._preview_acceleration(position, velocity, target_pos, cfg.reference_speed_mps)
-        self._reference = Pose(position, rotation)
+        self._reference_velocity = np.array(velocity, dtype=np.float64)
+        rotation = limit_rotation_step(
+            previous.rotation, self._command_rotation, cfg.max_angular_speed_rad_s * self.dt_s
+        )
+        acceleration = self._preview_acceleration(position, velocity, target_pos, cruise_mps)
+        position_m = np.array(position, dtype=np.float64)
+        self._reference = Pose(position_m, rotation)
         target_force = clamp_force_n(command.force_n, cfg.max_force_n - cfg.force_margin_n) if force_active else 0.0
         self._force_setpoint_n = limit_force_step(
             self._force_setpoint_n, target_force, cfg.max_force_rate_n_per_s * self.dt_s
@@ -503,7 +544,7 @@ class SafetySupervisor:
         return SafetyDecision(
             SafetyMode.TRACK,
             self._reference,
-            velocity,
+            self._reference_velocity.copy(),
             self._force_setpoint_n,
             force_active,
             0.0,
@@ -514,22 +555,22 @@ class SafetySupervisor:
         )
 
     def _preview_acceleration(
-        self, position: FloatArray, velocity: FloatArray, target: FloatArray, max_speed_mps: float
+        self,
+        position: Sequence[float],
+        velocity: Sequence[float],
+        target: Sequence[float],
+        max_speed_mps: float,
     ) -> FloatArray:
         """The reference's acceleration over the coming tick (one limiter step ahead).
 
         Feeding the last tick's change instead arrives one tick late and, at the end of a
         speed-up, pushes the tip 1.6 % past the speed limit.
         """
-        _, upcoming = limit_motion_step(
-            position,
-            velocity,
-            target,
-            max_speed_mps=max_speed_mps,
-            max_acceleration_mps2=self.config.max_acceleration_mps2,
-            dt_s=self.dt_s,
+        _, upcoming = _motion_step(
+            position, velocity, target, max_speed_mps, self.config.max_acceleration_mps2, self.dt_s
         )
-        return np.asarray((upcoming - velocity) / self.dt_s, dtype=np.float64)
+        dt_s = self.dt_s
+        return np.array([(u - v) / dt_s for u, v in zip(upcoming, velocity, strict=True)], dtype=np.float64)
 
     def _start_retract(self, now_ns: int, patient_from_probe: Pose, events: list[SafetyEvent]) -> SafetyDecision:
         axis = patient_from_probe.rotation[:, 2]
@@ -568,5 +609,7 @@ class SafetySupervisor:
             self._contact,
             self._hold_reason,
             tuple(events),
-            self._preview_acceleration(position, velocity, self._retract_goal.position_m, speed),
+            self._preview_acceleration(
+                position.tolist(), velocity.tolist(), self._retract_goal.position_m.tolist(), speed
+            ),
         )

@@ -24,12 +24,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from simrig.controller import Pose, cross
+from simrig.controller import Pose
 
 FloatArray = NDArray[np.float64]
 
@@ -116,6 +117,19 @@ class BumpTissue:
 
 
 @dataclass(frozen=True, eq=False)
+class _GridCells:
+    """A gridded surface rearranged for one-gather bilinear lookups of skin and thickness together.
+
+    Column ``ix * cells_y + iy`` of ``corners`` holds the cell's corner values in the row order
+    (g00, g01, g10, g11; first index along x) x (skin, thickness), so one ``np.take`` fetches all
+    eight per point with the points along the fast axis.
+    """
+
+    corners: FloatArray  # (8, cells)
+    cells_y: int
+
+
+@dataclass(frozen=True, eq=False)
 class GriddedTissue:
     """Any surface sampled once on a regular grid and interpolated bilinearly afterwards.
 
@@ -173,6 +187,33 @@ class GriddedTissue:
         g00, g10 = grid[ix, iy], grid[ix + 1, iy]
         g01, g11 = grid[ix, iy + 1], grid[ix + 1, iy + 1]
         return np.asarray((1 - tx) * ((1 - ty) * g00 + ty * g01) + tx * ((1 - ty) * g10 + ty * g11), dtype=np.float64)
+
+    @cached_property
+    def _cells(self) -> _GridCells:
+        """The corner table behind :meth:`skin_and_thickness_m`, built on first use (~3 MB)."""
+        nx, ny = self.skin_grid_m.shape
+        fields = np.stack([self.skin_grid_m, self.thickness_grid_m])  # (2, nx, ny)
+        corners = np.stack([fields[:, :-1, :-1], fields[:, :-1, 1:], fields[:, 1:, :-1], fields[:, 1:, 1:]])
+        return _GridCells(np.ascontiguousarray(corners.reshape(8, (nx - 1) * (ny - 1))), ny - 1)
+
+    def skin_and_thickness_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        """Skin height and soft-tissue thickness at the points, stacked as ``(2, *shape)``.
+
+        The same bilinear interpolation and edge clamping as :meth:`skin_z_m` and
+        :meth:`soft_tissue_thickness_m`, bit for bit, but the contact model asks for both fields
+        at the same 225 points every physics step: doing the index arithmetic once and fetching
+        all eight corner values with one gather replaces about forty small numpy calls.
+        """
+        nx, ny = self.skin_grid_m.shape
+        cells = self._cells
+        fx = np.minimum(np.maximum((x_m - self.x0_m) / self.step_x_m, 0.0), nx - 1.0)
+        fy = np.minimum(np.maximum((y_m - self.y0_m) / self.step_y_m, 0.0), ny - 1.0)
+        ix = np.minimum(fx.astype(np.int64), nx - 2)
+        iy = np.minimum(fy.astype(np.int64), ny - 2)
+        tx, ty = fx - ix, fy - iy
+        g = np.take(cells.corners, ix * cells.cells_y + iy, axis=1)  # (8, *shape)
+        uy = 1 - ty
+        return np.asarray((1 - tx) * (uy * g[0:2] + ty * g[2:4]) + tx * (uy * g[4:6] + ty * g[6:8]), dtype=np.float64)
 
     def skin_z_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
         return self._interp(self.skin_grid_m, x_m, y_m)
@@ -256,6 +297,25 @@ def layer_energy_j_per_m3(strain: FloatArray, modulus_pa: float, stiffening: flo
     return np.asarray(modulus_pa * (np.expm1(g * s) - g * s) / (g * g), dtype=np.float64)
 
 
+#: Offsets (in units of ``gradient_step_m``) of the five surface samples per face point:
+#: centre, +x, -x, +y, -y, for the central-difference gradients.
+_GRADIENT_OFFSETS_X = np.array([0.0, 1.0, -1.0, 0.0, 0.0])[:, None]
+_GRADIENT_OFFSETS_Y = np.array([0.0, 0.0, 0.0, 1.0, -1.0])[:, None]
+
+
+def _skin_and_thickness(surface: TissueSurface, x_m: FloatArray, y_m: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Skin height and thickness at the points (any shape): a :class:`GriddedTissue` answers
+    both in one pass, any other surface gets one vectorised call per function."""
+    if isinstance(surface, GriddedTissue):
+        skin, thick = surface.skin_and_thickness_m(x_m, y_m)
+        return skin, thick
+    shape = x_m.shape
+    x, y = x_m.ravel(), y_m.ravel()
+    skin = np.asarray(surface.skin_z_m(x, y), dtype=np.float64).reshape(shape)
+    thick = np.asarray(surface.soft_tissue_thickness_m(x, y), dtype=np.float64).reshape(shape)
+    return skin, thick
+
+
 def tissue_contact(
     surface: TissueSurface,
     patient_from_probe: Pose,
@@ -268,59 +328,65 @@ def tissue_contact(
 
     Penetration is measured along the patient z axis (the columns are vertical), velocities
     are those of the probe tip frame.  ``face_probe_m`` lets a caller reuse the sample grid.
+    This runs every physics step (1 kHz) on 45 face samples, so it is written for few numpy
+    calls: each costs about a microsecond whatever its size.
     """
     face = face_samples_probe_m(config) if face_probe_m is None else face_probe_m
     n = face.shape[0]
     area_m2 = config.face_width_m * config.face_length_m / n
     points = patient_from_probe.apply(face)
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    x, y, z = points.T
     d = config.gradient_step_m
-    # One vectorised call per surface function: centre, +x, -x, +y, -y.
-    xs = np.concatenate([x, x + d, x - d, x, x])
-    ys = np.concatenate([y, y, y, y + d, y - d])
-    skin = np.asarray(surface.skin_z_m(xs, ys), dtype=np.float64).reshape(5, n)
-    thick = np.asarray(surface.soft_tissue_thickness_m(xs, ys), dtype=np.float64).reshape(5, n)
-    thick = np.maximum(thick, config.min_thickness_m)
+    # One surface query for all samples, rows centre, +x, -x, +y, -y (x - d is x + (-d), exactly).
+    skin, thick = _skin_and_thickness(surface, x + d * _GRADIENT_OFFSETS_X, y + d * _GRADIENT_OFFSETS_Y)
     penetration = skin[0] - z
     contact = penetration > 0.0
-    if not np.any(contact):
+    if not contact.any():
         return NO_CONTACT
+    thick = np.maximum(thick, config.min_thickness_m)
     h = thick[0]
     strain = penetration / h
     modulus, gamma = config.youngs_modulus_pa, config.stiffening
-    pressure = layer_pressure_pa(strain, modulus, gamma)
-    skin_grad = np.stack([(skin[1] - skin[2]) / (2 * d), (skin[3] - skin[4]) / (2 * d)])
-    thick_grad = np.stack([(thick[1] - thick[2]) / (2 * d), (thick[3] - thick[4]) / (2 * d)])
+    # Where there is no contact the strain is <= 0 and both laws give 0: one clamped strain
+    # serves the pressure, the energy and the stiffness (layer_pressure_pa and
+    # layer_energy_j_per_m3 inline, sharing their expm1).
+    s = np.maximum(strain, 0.0)
+    gamma_s = gamma * s
+    growth = np.expm1(gamma_s)
+    pressure = modulus * growth / gamma
+    energy_per_strain = modulus * (growth - gamma_s) / (gamma * gamma)
+    skin_grad = (skin[1::2] - skin[2::2]) / (2 * d)  # rows: d/dx, d/dy
+    thick_grad = (thick[1::2] - thick[2::2]) / (2 * d)
 
     # Elastic tangential force: -dU/d(shift) with U = sum A h w(s).
-    s = np.where(contact, strain, 0.0)
-    energy_per_strain = layer_energy_j_per_m3(s, modulus, gamma)
     thickness_term = energy_per_strain - s * pressure  # d(h w(s))/dh at fixed penetration
-    grad_energy = area_m2 * (pressure * skin_grad + thickness_term * thick_grad)
-    tangential = -grad_energy.sum(axis=1)
+    tangential_x, tangential_y = (-area_m2 * (skin_grad @ pressure + thick_grad @ thickness_term)).tolist()
 
-    # Kelvin-Voigt normal damping on the penetration rate of each sample.
+    # Kelvin-Voigt normal damping on the penetration rate of each sample; the point velocity
+    # v + w x r as one product with the cross-product matrix of w.
+    wx, wy, wz = angular_velocity_patient_rad_s.tolist()
     rel = points - patient_from_probe.position_m
-    point_vel = linear_velocity_patient_mps + cross(angular_velocity_patient_rad_s, rel)
+    point_vel = rel @ np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]]) + linear_velocity_patient_mps
     penetration_rate = (skin_grad * point_vel[:, :2].T).sum(axis=0) - point_vel[:, 2]
-    stiffness_pa = modulus * np.exp(gamma * s)
-    viscous_pa = config.viscous_time_s * stiffness_pa * penetration_rate / h
+    stiffness_pa = modulus * np.exp(gamma_s)
+    viscous_pa = (config.viscous_time_s * stiffness_pa) * penetration_rate / h
     normal_each = np.where(contact, np.maximum(area_m2 * (pressure + viscous_pa), 0.0), 0.0)
     normal_n = float(normal_each.sum())
     if normal_n <= 0.0:
         return NO_CONTACT
 
-    slide = linear_velocity_patient_mps[:2]
-    speed = math.hypot(float(slide[0]), float(slide[1]))
+    slide_x, slide_y = float(linear_velocity_patient_mps[0]), float(linear_velocity_patient_mps[1])
+    speed = math.hypot(slide_x, slide_y)
     smoothing = math.hypot(speed, config.friction_smoothing_mps)
-    friction = -config.friction_coefficient * normal_n * slide / smoothing
-
-    force = np.array([tangential[0] + friction[0], tangential[1] + friction[1], normal_n], dtype=np.float64)
-    centre = (normal_each[:, None] * points).sum(axis=0) / normal_n
+    friction_n = -config.friction_coefficient * normal_n  # times the smoothed slide direction
+    force = np.array(
+        [tangential_x + friction_n * slide_x / smoothing, tangential_y + friction_n * slide_y / smoothing, normal_n],
+        dtype=np.float64,
+    )
     return ContactResult(
         force_patient_n=force,
-        point_patient_m=np.asarray(centre, dtype=np.float64),
+        point_patient_m=(normal_each @ points) / normal_n,
         normal_force_n=normal_n,
         max_penetration_m=float(penetration.max()),
-        contact_fraction=float(contact.mean()),
+        contact_fraction=float(np.count_nonzero(contact)) / n,
     )
