@@ -7,14 +7,24 @@ processes, so on 2 cores the rig keeps up while the slower of the two does; on o
 their sum does. Baseline in the same run: bare PyBullet stepping of the same robot (no controller,
 no contact), the 2.5-6x the facts quote for physics plus a Python controller.
 
-    python benchmarks/bench_rig_realtime.py [--length-mm 60] [--speed-mm-s 20]
+Then the live flow (``--no-live`` skips it): ``sonoflow run flows/rig_sweep.yaml``, where timers
+pace everything at 1x real time, with each process's CPU time sampled from /proc over the steady
+part of the sweep. A process using a fraction f of a core at 1x could run 1/f times faster; all of
+them together on 2 cores, 2/sum. This counts what the compute-only figure leaves out: Zenoh, CDR,
+the stamp merge, the recorder and the router.
+
+    python benchmarks/bench_rig_realtime.py [--length-mm 60] [--speed-mm-s 20] [--no-live]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 from simrig.ops.robot_rig import RobotRig
 from simrig.ops.sweep_planner import SweepPlanner
@@ -25,6 +35,67 @@ from sonoflow.messages import stamp_ns_of
 
 TICK_NS = 10_000_000
 FRAME_NS = 1_000_000_000 // 30
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _descendants(pid: int) -> list[int]:
+    out = [pid]
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            for child in Path(f"/proc/{pid}/task/{task}/children").read_text().split():
+                out += _descendants(int(child))
+    except FileNotFoundError:
+        pass
+    return out
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def _role(pid: int) -> str:
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_text().split("\0")
+    except FileNotFoundError:
+        return "?"
+    if "--operator" in argv:
+        return argv[argv.index("--operator") + 1]
+    return "recorder" if "sonoflow.recorder" in argv else "launcher + router"
+
+
+def live_cpu(window_s: float, record: bool) -> tuple[dict[str, float], float]:
+    """Fraction of a core per process of a live rig sweep over ``window_s`` of its steady part."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return _live_cpu(window_s, ["--record", f"{tmp}/rig.mcap"] if record else ["--no-record"])
+
+
+def _live_cpu(window_s: float, record_args: list[str]) -> tuple[dict[str, float], float]:
+    proc = subprocess.Popen([sys.executable, "-m", "sonoflow.cli", "run", "flows/rig_sweep.yaml", *record_args],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if line.lstrip().startswith("us ") and "running" in line:
+            break
+    time.sleep(1.0)  # past the force ramp
+    pids = _descendants(proc.pid)
+    roles = {pid: _role(pid) for pid in pids}
+    before = {pid: _cpu_s(pid) for pid in pids}
+    t0 = time.monotonic()
+    time.sleep(window_s)
+    after = {pid: _cpu_s(pid) for pid in pids}
+    wall_s = time.monotonic() - t0
+    proc.stderr.read()
+    proc.wait()
+    fractions: dict[str, float] = {}
+    for pid in pids:
+        a, b = before[pid], after[pid]
+        if a is not None and b is not None:
+            fractions[roles[pid]] = fractions.get(roles[pid], 0.0) + (b - a) / wall_s
+    return fractions, wall_s
 
 
 def main() -> None:
@@ -32,6 +103,7 @@ def main() -> None:
     parser.add_argument("--length-mm", type=float, default=60.0)
     parser.add_argument("--speed-mm-s", type=float, default=20.0)
     parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument("--no-live", action="store_true", help="skip the live flow")
     args = parser.parse_args()
     sweep = {"length_mm": args.length_mm, "speed_mm_s": args.speed_mm_s}
 
@@ -89,6 +161,18 @@ def main() -> None:
           f"{sim_s / max(robot_s, emulator_s):12.2f}")
     print(f"{'whole rig, 1 core (sum)':<50} {planner_s + robot_s + emulator_s:8.2f} "
           f"{sim_s / (planner_s + robot_s + emulator_s):12.2f}")
+    if args.no_live:
+        return
+    for record in (False, True):
+        fractions, wall_s = live_cpu(7.0, record)
+        print()
+        print(f"live: sonoflow run flows/rig_sweep.yaml {'with' if record else 'without'} the recorder, "
+              f"CPU over {wall_s:.1f} s at 1x real time")
+        print(f"{'process':<50} {'% of a core':>11} {'x real time':>12}")
+        for role, fraction in sorted(fractions.items(), key=lambda kv: -kv[1]):
+            print(f"{role:<50} {100 * fraction:11.1f} {1 / max(fraction, 1e-9):12.2f}")
+        total = sum(fractions.values())
+        print(f"{'whole rig, 2 cores (2 / total)':<50} {100 * total:11.1f} {2 / total:12.2f}")
 
 
 if __name__ == "__main__":
