@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from procfs import cmdline, cpu_ns, descendants
+
 from simrig.ops.robot_rig import RobotRig
 from simrig.ops.sweep_planner import SweepPlanner
 from simrig.ops.us_emulator import UsEmulator
@@ -38,30 +40,8 @@ FRAME_NS = 1_000_000_000 // 30
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _descendants(pid: int) -> list[int]:
-    out = [pid]
-    try:
-        for task in os.listdir(f"/proc/{pid}/task"):
-            for child in Path(f"/proc/{pid}/task/{task}/children").read_text().split():
-                out += _descendants(int(child))
-    except FileNotFoundError:
-        pass
-    return out
-
-
-def _cpu_s(pid: int) -> float | None:
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except FileNotFoundError:
-        return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
-
-
 def _role(pid: int) -> str:
-    try:
-        argv = Path(f"/proc/{pid}/cmdline").read_text().split("\0")
-    except FileNotFoundError:
-        return "?"
+    argv = cmdline(pid)
     if "--operator" in argv:
         return argv[argv.index("--operator") + 1]
     return "recorder" if "sonoflow.recorder" in argv else "launcher + router"
@@ -81,12 +61,12 @@ def _live_cpu(window_s: float, record_args: list[str]) -> tuple[dict[str, float]
         if line.lstrip().startswith("us ") and "running" in line:
             break
     time.sleep(1.0)  # past the force ramp
-    pids = _descendants(proc.pid)
+    pids = descendants(proc.pid)
     roles = {pid: _role(pid) for pid in pids}
-    before = {pid: _cpu_s(pid) for pid in pids}
+    before = {pid: cpu_ns(pid) for pid in pids}
     t0 = time.monotonic()
     time.sleep(window_s)
-    after = {pid: _cpu_s(pid) for pid in pids}
+    after = {pid: cpu_ns(pid) for pid in pids}
     wall_s = time.monotonic() - t0
     proc.stderr.read()
     proc.wait()
@@ -94,7 +74,7 @@ def _live_cpu(window_s: float, record_args: list[str]) -> tuple[dict[str, float]
     for pid in pids:
         a, b = before[pid], after[pid]
         if a is not None and b is not None:
-            fractions[roles[pid]] = fractions.get(roles[pid], 0.0) + (b - a) / wall_s
+            fractions[roles[pid]] = fractions.get(roles[pid], 0.0) + (b - a) / 1e9 / wall_s
     return fractions, wall_s
 
 

@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 import zenoh
 from mcap.writer import CompressionType, Writer
+from procfs import cmdline, cpu_ns
 
 from sonoflow.flow import load_flow
 from sonoflow.launcher import runtime_file
@@ -240,24 +241,6 @@ def role_writer(endpoint: str, out: str) -> int:
 
 # ------------------------------------------------------------------------------------------------
 # Driver helpers.
-
-
-CLOCK_TICK_NS = 1_000_000_000 // os.sysconf("SC_CLK_TCK")
-
-
-def cpu_ns(pid: int) -> int | None:
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_NS
-
-
-def cmdline(pid: int) -> list[str]:
-    try:
-        return [a.decode(errors="replace") for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") if a]
-    except OSError:
-        return []
 
 
 @dataclass

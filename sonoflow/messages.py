@@ -138,30 +138,40 @@ def stamp_ns_from_cdr(payload: bytes | memoryview, msgtype: str) -> int | None:
     return sec * 1_000_000_000 + nanosec
 
 
+_PIXEL_LAYOUTS = {"mono8": (np.uint8, 1), "mono16": (np.uint16, 1), "8UC1": (np.uint8, 1), "16UC1": (np.uint16, 1),
+                  "rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3), "rgba8": (np.uint8, 4), "16SC1": (np.int16, 1),
+                  "32FC1": (np.float32, 1)}
+"""sensor_msgs/Image encoding -> (pixel dtype, channels) of the encodings read and written here."""
+_ENCODING_OF = {(np.dtype(dtype), channels): encoding
+                for encoding, (dtype, channels) in reversed(_PIXEL_LAYOUTS.items())}
+"""(dtype, channels) -> the encoding written for it (the first listed: mono8, not 8UC1; rgb8, not bgr8)."""
+
+
 def image_from_array(array: np.ndarray, *, stamp_ns: int, frame_id: str = "") -> Any:
-    """A ``sensor_msgs/Image`` (mono8 or mono16) holding ``array`` (rows, cols)."""
-    if array.ndim != 2 or array.dtype not in (np.uint8, np.uint16):
-        raise MessageError(f"image array must be 2-D uint8 or uint16, got {array.dtype} {array.shape}")
-    rows, cols = array.shape
-    encoding = "mono8" if array.dtype == np.uint8 else "mono16"
-    data = np.ascontiguousarray(array).reshape(-1).view(np.uint8)
+    """A ``sensor_msgs/Image`` holding ``array``: (rows, cols) uint8/uint16/int16/float32, or
+    (rows, cols, 3 or 4) uint8 as rgb8/rgba8; little endian."""
+    channels = 1 if array.ndim == 2 else array.shape[2] if array.ndim == 3 else 0
+    encoding = _ENCODING_OF.get((array.dtype.newbyteorder("="), channels))
+    if encoding is None:
+        raise MessageError(
+            f"image array {array.dtype} {array.shape} has no sensor_msgs/Image encoding here (known: "
+            + ", ".join(f"{np.dtype(d).name} x{c} -> {e}" for (d, c), e in _ENCODING_OF.items()) + ")"
+        )
+    pixels = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+    rows, cols = array.shape[:2]
     return Image(
         header=header(stamp_ns, frame_id),
         height=rows,
         width=cols,
         encoding=encoding,
         is_bigendian=0,
-        step=cols * array.dtype.itemsize,
-        data=data,
+        step=cols * channels * array.dtype.itemsize,
+        data=pixels.reshape(-1).view(np.uint8),
     )
 
 
-_PIXEL_LAYOUTS = {"mono8": (np.uint8, 1), "mono16": (np.uint16, 1), "8UC1": (np.uint8, 1), "16UC1": (np.uint16, 1),
-                  "rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3)}
-
-
 def array_from_image(msg: Any) -> np.ndarray:
-    """The pixels of a mono8/mono16 (height, width) or rgb8/bgr8 (height, width, 3) ``sensor_msgs/Image``, as a view."""
+    """The pixels of a ``sensor_msgs/Image`` as a view: (height, width), or (height, width, channels)."""
     layout = _PIXEL_LAYOUTS.get(msg.encoding)
     if layout is None:
         raise MessageError(f"image encoding {msg.encoding!r} is not supported ({', '.join(_PIXEL_LAYOUTS)})")

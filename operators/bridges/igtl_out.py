@@ -36,6 +36,7 @@ from typing import Any, Literal
 import numpy as np
 import pyigtl
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+from scipy.spatial.transform import Rotation
 
 from sonoflow.errors import SonoflowError
 from sonoflow.messages import Image, PoseStamped, UsImageInfo, VertebraLabel, array_from_image, stamp_ns_of
@@ -91,30 +92,16 @@ def image_to_probe_mm(rows: int, cols: int, *, axial_spacing_mm: float, lateral_
     return matrix
 
 
-def quaternion_to_rotation(x: float, y: float, z: float, w: float) -> np.ndarray | None:
-    """3x3 rotation of a quaternion (normalised here); None for a zero or non-finite one."""
-    q = np.array([x, y, z, w], dtype=np.float64)
-    norm = float(np.linalg.norm(q))
-    if not (np.all(np.isfinite(q)) and norm > 1e-9):
-        return None
-    x, y, z, w = q / norm
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def pose_matrix_mm(pose: Any) -> np.ndarray | None:
     """A ``geometry_msgs/Pose`` (metres, quaternion xyzw) as a 4x4 with millimetre translation;
     None when the pose is not valid (NaN position, zero quaternion: the rig's "no pose")."""
     p, o = pose.position, pose.orientation
-    rotation = quaternion_to_rotation(o.x, o.y, o.z, o.w)
+    quat = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
     position_mm = np.array([p.x, p.y, p.z], dtype=np.float64) * 1000.0
-    if rotation is None or not np.all(np.isfinite(position_mm)):
+    if not (np.all(np.isfinite(quat)) and np.linalg.norm(quat) > 1e-9 and np.all(np.isfinite(position_mm))):
         return None
     matrix = np.eye(4)
-    matrix[:3, :3] = rotation
+    matrix[:3, :3] = Rotation.from_quat(quat).as_matrix()  # normalises the quaternion
     matrix[:3, 3] = position_mm
     return matrix
 

@@ -19,7 +19,7 @@ import pyigtl
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
-from sonoflow.errors import OperatorError
+from sonoflow.errors import MessageError, OperatorError
 from sonoflow.messages import (
     BridgeStatus,
     Image,
@@ -29,6 +29,7 @@ from sonoflow.messages import (
     Quaternion,
     UsImageInfo,
     header,
+    image_from_array,
 )
 from sonoflow.operator import Context, Source, SourceIO
 
@@ -39,9 +40,6 @@ _EXTENDED_HEADER = struct.Struct("> H H I I")
 MAX_BODY_BYTES = 256 * 1024 * 1024
 _SCALAR_TYPES = {2: np.int8, 3: np.uint8, 4: np.int16, 5: np.uint16, 6: np.int32, 7: np.uint32,
                  10: np.float32, 11: np.float64}
-_ENCODINGS = {(np.dtype(np.uint8), 1): "mono8", (np.dtype(np.uint16), 1): "mono16",
-              (np.dtype(np.uint8), 3): "rgb8", (np.dtype(np.uint8), 4): "rgba8",
-              (np.dtype(np.int16), 1): "16SC1", (np.dtype(np.float32), 1): "32FC1"}
 PROBE_FRAME = "probe"
 REFERENCE_FRAME = "patient"
 
@@ -194,17 +192,11 @@ def parse_transform(head: IgtlHeader, body: bytes | bytearray | memoryview) -> n
 def image_messages(image: IgtlImage, *, stamp_ns: int, frame_id: str, geometry: str,
                    centre_frequency_hz: float) -> tuple[Any, Any]:
     """``sensor_msgs/Image`` and ``UsImageInfo`` of an IGTL image (rows axial, columns lateral)."""
-    pixels = np.ascontiguousarray(image.pixels)
-    components = 1 if pixels.ndim == 2 else pixels.shape[2]
-    encoding = _ENCODINGS.get((pixels.dtype, components))
-    if encoding is None:
-        raise IgtlFormatError(
-            f"IMAGE from device {image.device_name!r}: {components} component(s) of {pixels.dtype} has no "
-            f"sensor_msgs/Image encoding here (known: {sorted(set(_ENCODINGS.values()))})"
-        )
-    rows, cols = pixels.shape[:2]
-    img = Image(header=header(stamp_ns, frame_id), height=rows, width=cols, encoding=encoding, is_bigendian=0,
-                step=cols * components * pixels.dtype.itemsize, data=pixels.reshape(-1).view(np.uint8))
+    try:
+        img = image_from_array(image.pixels, stamp_ns=stamp_ns, frame_id=frame_id)
+    except MessageError as exc:
+        raise IgtlFormatError(f"IMAGE from device {image.device_name!r}: {exc}") from exc
+    rows, cols = image.pixels.shape[:2]
     lateral_mm, axial_mm = image.spacing_mm
     info = UsImageInfo(header=header(stamp_ns, frame_id), geometry=geometry, axial_spacing_m=axial_mm / 1000,
                        lateral_spacing_m=lateral_mm / 1000, depth_m=rows * axial_mm / 1000,

@@ -19,7 +19,7 @@ import queue
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -133,22 +133,6 @@ def convert_frame(frame: np.ndarray, encoding: Encoding) -> np.ndarray:
     if code is None:
         raise VideoDeviceError(f"cannot convert a {channels}-channel frame to {encoding}")
     return np.ascontiguousarray(cv2.cvtColor(frame, code))
-
-
-def image_message(pixels: np.ndarray, *, stamp_ns: int, frame_id: str) -> Any:
-    """A ``sensor_msgs/Image``: mono8 for (rows, cols), rgb8 for (rows, cols, 3) uint8 pixels."""
-    if pixels.ndim == 2:
-        return image_from_array(pixels, stamp_ns=stamp_ns, frame_id=frame_id)
-    rows, cols, _ = pixels.shape
-    return Image(
-        header=header(stamp_ns, frame_id),
-        height=rows,
-        width=cols,
-        encoding="rgb8",
-        is_bigendian=0,
-        step=cols * 3,
-        data=np.ascontiguousarray(pixels).reshape(-1),
-    )
 
 
 def passes_rate_gate(stamp_ns: int, last_published_ns: int | None, rate_hz: float | None) -> bool:
@@ -456,7 +440,7 @@ class VideoCapture(Source):
             return
         self._last_published_ns = frame.stamp_ns
         pixels = convert_frame(crop_frame(frame.pixels, cfg.crop), cfg.encoding)
-        io.emit("image", image_message(pixels, stamp_ns=frame.stamp_ns, frame_id=cfg.frame_id))
+        io.emit("image", image_from_array(pixels, stamp_ns=frame.stamp_ns, frame_id=cfg.frame_id))
         self._published += 1
 
     def _reopen(self, ctx: Context, io: SourceIO) -> cv2.VideoCapture | None:

@@ -26,7 +26,6 @@ from operators.bridges.video import (
     crop_frame,
     describe_device,
     device_kind,
-    image_message,
     is_stalled,
     parse_device,
     passes_rate_gate,
@@ -34,7 +33,7 @@ from operators.bridges.video import (
 )
 from sonoflow.harness import run_source
 from sonoflow.host import OperatorHost, SourceRunner
-from sonoflow.messages import array_from_image, decode, encode, msgtype_of, stamp_ns_of
+from sonoflow.messages import array_from_image, decode, encode, image_from_array, msgtype_of, stamp_ns_of
 
 WIDTH, HEIGHT = 160, 120
 BAR_X0, BAR_W = 12, 4
@@ -153,14 +152,14 @@ def test_colour_conversion_from_opencv_bgr() -> None:
 
 def test_image_messages_survive_cdr_in_both_encodings() -> None:
     rgb = scene(1, colour=True)[..., ::-1]
-    msg = decode(encode(image_message(rgb, stamp_ns=1_700_000_000_123_456_789, frame_id="probe")),
-                 msgtype_of(image_message(rgb, stamp_ns=0, frame_id="")))
+    msg = decode(encode(image_from_array(rgb, stamp_ns=1_700_000_000_123_456_789, frame_id="probe")),
+                 msgtype_of(image_from_array(rgb, stamp_ns=0, frame_id="")))
     assert (msg.encoding, msg.width, msg.height, msg.step, msg.header.frame_id) == ("rgb8", WIDTH, HEIGHT,
                                                                                      3 * WIDTH, "probe")
     assert stamp_ns_of(msg) == 1_700_000_000_123_456_789
     assert np.array_equal(pixels_of(msg), rgb)
     grey = scene(1, colour=False)[..., 0]
-    mono = image_message(grey, stamp_ns=5, frame_id="probe")
+    mono = image_from_array(grey, stamp_ns=5, frame_id="probe")
     assert mono.encoding == "mono8" and np.array_equal(array_from_image(mono), grey)
 
 
