@@ -1,0 +1,101 @@
+"""Stage 3: the point-spread function (axial pulse, lateral beam)."""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+import scipy.fft
+import scipy.signal
+
+from simrig.us._util import ComplexArray, Float32Array, FloatArray, _line_blocks
+from simrig.us.geometry import ProbeGeometry
+
+
+def lateral_beam_sigma_m(depth_m: FloatArray, probe: ProbeGeometry) -> FloatArray:
+    """Two-way lateral beam width (Gaussian sigma) with depth.
+
+    Transmit: a Gaussian beam focused at ``focal_depth_m`` by ``tx_aperture_m`` (waist
+    ``lambda z_f / A``, widening past the Rayleigh range).  Receive: dynamic focusing at
+    ``rx_f_number`` until the aperture reaches ``rx_aperture_max_m``.  Two-way is the product
+    of the two profiles.
+    """
+    lam = probe.wavelength_m
+    z = np.maximum(depth_m, 1e-4)
+    fwhm_to_sigma = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+    waist = lam * probe.focal_depth_m / probe.tx_aperture_m * fwhm_to_sigma
+    rayleigh = 4.0 * math.pi * waist * waist / lam
+    sigma_tx = waist * np.sqrt(1.0 + ((z - probe.focal_depth_m) / rayleigh) ** 2)
+    f_number = np.maximum(probe.rx_f_number, z / probe.rx_aperture_max_m)
+    sigma_rx = lam * f_number * fwhm_to_sigma
+    return np.asarray(1.0 / np.sqrt(1.0 / sigma_tx**2 + 1.0 / sigma_rx**2), dtype=np.float64)
+
+
+
+def axial_sigma_m(probe: ProbeGeometry) -> float:
+    """Sigma of the pulse envelope in display depth, widened by the sample bin it lands in."""
+    sigma_f = probe.fractional_bandwidth * probe.center_frequency_hz / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+    sigma_t = 1.0 / (2.0 * math.pi * sigma_f)
+    sigma_u = probe.assumed_sound_speed_m_s * sigma_t / 2.0
+    return math.sqrt(sigma_u**2 + probe.sample_spacing_m**2 / 12.0)
+
+
+
+@lru_cache(maxsize=16)
+def _psf(probe: ProbeGeometry) -> tuple[Float32Array, Float32Array, ComplexArray, Float32Array]:
+    """Axial kernel (peak 1), lateral weights per depth (sum 1), their FFT, diffuse scaling."""
+    du = probe.sample_spacing_m
+    sig_a = axial_sigma_m(probe) / du
+    ka = max(1, math.ceil(3.0 * sig_a))
+    m = np.arange(-ka, ka + 1)
+    axial = np.exp(-0.5 * (m / sig_a) ** 2)
+    depth = np.arange(probe.n_samples, dtype=np.float64) * du
+    line_spacing = probe.line_pitch_m * math.cos(math.radians(probe.steer_deg)) * (1.0 + depth / probe.apex_distance_m)
+    sig_l = lateral_beam_sigma_m(depth, probe) / line_spacing
+    kl = max(1, math.ceil(3.5 * float(sig_l.max())))
+    k = np.arange(-kl, kl + 1)
+    lateral = np.exp(-0.5 * (k[None, :] / sig_l[:, None]) ** 2)
+    lateral /= lateral.sum(axis=1, keepdims=True)
+    # Zero padding by the kernel's half width keeps the circular convolution off the lines.
+    n_fft = scipy.fft.next_fast_len(probe.n_lines + kl)
+    circ = np.zeros((n_fft, probe.n_samples))
+    circ[k % n_fft, :] = lateral.T
+    transfer = scipy.fft.fft(circ, axis=0).astype(np.complex64)
+    diffuse = 1.0 / np.sqrt(np.sum(axial**2) * np.sum(lateral**2, axis=1))
+    return axial.astype(np.float32), lateral.astype(np.float32), transfer, diffuse.astype(np.float32)
+
+
+
+def apply_psf(echo: ComplexArray, probe: ProbeGeometry) -> ComplexArray:
+    """Stage 3: axial pulse along each line, depth-dependent lateral beam across lines.
+
+    The axial kernel is real, so it runs on the interleaved (re, im) float32 view: one real
+    multiply-add per tap and component (a complex product would first widen the weight to
+    complex), with zeros beyond the ends of each line.
+    """
+    axial, _, transfer, _ = _psf(probe)
+    ka = axial.size // 2
+    n_lines, n_samples = echo.shape
+    parts_all = np.ascontiguousarray(echo).view(np.float32)  # (n_lines, 2 n_samples)
+    out_all = np.empty_like(parts_all)
+    for sl in _line_blocks(n_lines):  # blocks of lines stay in cache across the taps
+        parts, out = parts_all[sl], out_all[sl]
+        np.multiply(parts, axial[ka], out=out)
+        pair = np.empty_like(parts)
+        for m in range(1, min(ka, n_samples // 2) + 1):
+            w = 2 * m  # m samples in the float view
+            np.add(parts[:, 2 * w :], parts[:, : -2 * w], out=pair[:, w:-w])  # x[i + m] + x[i - m]
+            pair[:, :w] = parts[:, w : 2 * w]  # x[i + m] + 0 before the line's start ...
+            pair[:, -w:] = parts[:, -2 * w : -w]  # ... x[i - m] + 0 past its end
+            pair *= axial[ka + m]
+            out += pair
+        for m in range(n_samples // 2 + 1, ka + 1):  # kernel longer than half a line: rare, plain
+            shifted = np.zeros_like(parts)
+            shifted[:, : -2 * m] += parts[:, 2 * m :]
+            shifted[:, 2 * m :] += parts[:, : -2 * m]
+            shifted *= axial[ka + m]
+            out += shifted
+    spectrum = scipy.fft.fft(out_all.view(np.complex64), n=transfer.shape[0], axis=0)
+    spectrum *= transfer
+    return np.asarray(scipy.fft.ifft(spectrum, axis=0, overwrite_x=True)[:n_lines], dtype=np.complex64)

@@ -1,0 +1,281 @@
+"""Stage 1: where each scanline goes and what tissue it meets (compression, sound speed, scatter)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from simrig.patient import SUPPORT_DEPTH_M, Tissue, TissueId
+from simrig.us._util import (
+    BoolArray,
+    ComplexArray,
+    Float32Array,
+    FloatArray,
+    LabelArray,
+    _checked_labels,
+    _line_blocks,
+    _lookup,
+)
+from simrig.us.geometry import ProbeGeometry, _points, _sample_grid, _undeformed_samples, _world_lines
+from simrig.us.phantoms import Medium
+from simrig.us.speckle import _speckle
+from simrig.us.tables import _tables
+
+
+def _layer_force_n(
+    push_m: FloatArray, gap_m: FloatArray, support_m: FloatArray, probe: ProbeGeometry, medium: Medium
+) -> FloatArray:
+    """Force of the tissue columns under the face for each candidate push past the pose."""
+    strain = push_m[:, None] - gap_m[None, :]
+    strain += np.abs(strain)  # 2 max(strain, 0), exactly (a scalar maximum is numpy's slow path)
+    strain *= 0.5
+    strain /= support_m[None, :]
+    g = medium.soft_tissue_stiffening
+    pressure = medium.soft_tissue_modulus_pa * np.expm1(g * strain) / g
+    return np.asarray(pressure.sum(axis=1) * (probe.line_pitch_m * probe.elevation_m), dtype=np.float64)
+
+
+
+def extra_push_m(
+    force_n: float, gap_m: FloatArray, support_m: FloatArray, probe: ProbeGeometry, medium: Medium
+) -> float:
+    """Push beyond the pose that makes the tissue layer carry ``force_n`` (0 if it already does).
+
+    ``gap_m`` is the signed distance from the face to the undeformed skin along each line
+    (negative where the pose already presses in), ``support_m`` the tissue over bone.  The
+    force grows monotonically with the push: a grid search, then two refinements (to 0.3 um).
+    """
+    if _layer_force_n(np.zeros(1), gap_m, support_m, probe, medium)[0] >= force_n:
+        return 0.0
+    lo, hi = 0.0, float(np.max(support_m) + np.max(gap_m))
+    for _ in range(3):
+        grid = np.linspace(lo, hi, 65)
+        force = _layer_force_n(grid, gap_m, support_m, probe, medium)
+        k = int(np.searchsorted(force, force_n))
+        if k >= grid.size:
+            return hi
+        lo, hi = float(grid[max(k - 1, 0)]), float(grid[k])
+    return hi
+
+
+
+def _compress(t_m: Float32Array, support_m: Float32Array, indent_m: Float32Array) -> Float32Array:
+    """Undeformed depth below the skin of the point now ``t_m`` below the face (eq. 7.1).
+
+    Tissue between skin and support is squeezed uniformly (displacement zero at the bone,
+    the full indentation at the skin); the bone and what lies below move rigidly.  (A masked
+    multiply over the rigid part: a few times faster than ``np.where`` of two full arrays.)
+    """
+    knee = support_m - indent_m
+    out = t_m + indent_m
+    np.multiply(t_m, support_m / knee, out=out, where=t_m < knee)
+    return out
+
+
+
+@dataclass(frozen=True, eq=False)
+class ScanlineProperties:
+    """Tissue along every scanline on the display grid, shape ``(n_lines, n_samples)``.
+
+    ``gap_m``: signed face-to-skin distance per line before pressing (negative: pressed in);
+    ``support_m``: undeformed soft tissue from the skin to the first bone (capped);
+    ``indentation_m``: how far the skin is pushed in on each line; ``gel_m``: gel left between
+    face and skin; ``first_bone``: display sample where each line enters bone (-1: never).
+    """
+
+    labels: LabelArray
+    speckle: ComplexArray
+    coupled: BoolArray
+    gap_m: FloatArray
+    support_m: FloatArray
+    indentation_m: FloatArray
+    gel_m: FloatArray
+    first_bone: NDArray[np.intp]
+    in_contact: bool
+
+
+
+def _no_contact(probe: ProbeGeometry, gap_m: FloatArray) -> ScanlineProperties:
+    shape = (probe.n_lines, probe.n_samples)
+    zeros = np.zeros(probe.n_lines)
+    return ScanlineProperties(
+        labels=np.full(shape, TissueId.AIR, dtype=np.int8),
+        speckle=np.zeros(shape, dtype=np.complex64),
+        coupled=np.zeros(probe.n_lines, dtype=bool),
+        gap_m=gap_m,
+        support_m=np.full(probe.n_lines, SUPPORT_DEPTH_M),
+        indentation_m=zeros,
+        gel_m=zeros.copy(),
+        first_bone=np.full(probe.n_lines, -1, dtype=np.intp),
+        in_contact=False,
+    )
+
+
+
+def scanline_properties(
+    medium: Medium, world_from_probe: object, probe: ProbeGeometry, *, force_n: float
+) -> ScanlineProperties:
+    """Stage 1, vectorised over scanlines: compression, sound-speed map, tissue-fixed scatter."""
+    origins, dirs, cosz = _world_lines(world_from_probe, probe)
+    gap = (origins[:, 2] - medium.skin_z_m(origins[:, 0], origins[:, 1])) / cosz
+    if force_n < probe.contact_force_n:
+        return _no_contact(probe, gap)
+    du = probe.sample_spacing_m
+    n_lines, n_samples = probe.n_lines, probe.n_samples
+
+    # Undeformed tissue along each line from the skin down (sample k covers [k, k+1) du):
+    # gives the support, the first bone within SUPPORT_DEPTH_M.
+    centres = (np.arange(_undeformed_samples(probe)) + 0.5) * du
+    n_support = round(SUPPORT_DEPTH_M / du)
+    blocks = _line_blocks(n_lines)
+    undeformed = []
+    support = np.empty(n_lines)
+    for sl in blocks:
+        lab_s = medium.tissue_labels_xyz(*_points(origins[sl], dirs[sl], gap[sl, None] + centres[None, :]))
+        lab_s = _checked_labels(lab_s, medium.tissues, "medium.tissue_labels_xyz")
+        bone = _is_bone(lab_s[:, :n_support], medium.tissues)
+        support[sl] = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * du, SUPPORT_DEPTH_M)
+        undeformed.append(lab_s)
+    support = np.maximum(support, du)
+
+    tol = probe.coupling_gap_m + probe.coupling_gap_per_n_m * force_n
+    # Only a face on (or bridged by gel to) the skin can carry the force: a lifted probe with a
+    # force reading (sensor drift) stays lifted.
+    push = extra_push_m(force_n, gap, support, probe, medium) if gap.min() <= tol else 0.0
+    indent = np.minimum(np.maximum(push - gap, 0.0), probe.max_strain * support)
+    gel = np.maximum(gap - push, 0.0)
+    coupled = gel <= tol
+    if not coupled.any():
+        return _no_contact(probe, gap)
+
+    # A push deeper than the grid allows for reads tissue below it: label that depth for all
+    # lines in one call (the blocks would each make one; they still check, see _display_block).
+    deepest = _compress(
+        _sample_grid(probe)[0][-1:][None, :] - gel.astype(np.float32)[:, None],
+        support.astype(np.float32)[:, None],
+        indent.astype(np.float32)[:, None],
+    )
+    need = int(np.floor(deepest.max() * np.float32(1.0 / du))) + 2  # one to spare for rounding
+    if need > centres.size:
+        extra = (np.arange(centres.size, need) + 0.5) * du
+        deeper = medium.tissue_labels_xyz(*_points(origins, dirs, gap[:, None] + extra[None, :]))
+        deeper = _checked_labels(deeper, medium.tissues, "medium.tissue_labels_xyz")
+        undeformed = [np.concatenate([lab_s, deeper[sl]], axis=1) for sl, lab_s in zip(blocks, undeformed, strict=True)]
+
+    labels = np.empty((n_lines, n_samples), dtype=np.int8)
+    speckle = np.empty((n_lines, n_samples), dtype=np.complex64)
+    for sl, lab_s in zip(blocks, undeformed, strict=True):
+        _display_block(
+            medium,
+            probe,
+            origins[sl],
+            dirs[sl],
+            gap[sl],
+            support[sl],
+            indent[sl],
+            gel[sl],
+            lab_s,
+            labels[sl],
+            speckle[sl],
+        )
+    labels[~coupled] = TissueId.AIR
+    speckle[~coupled] = 0.0
+    first = first_bone_index(labels, medium.tissues)
+    return ScanlineProperties(labels, speckle, coupled, gap, support, indent, gel, first, True)
+
+
+
+def _display_block(
+    medium: Medium,
+    probe: ProbeGeometry,
+    origins: FloatArray,
+    dirs: FloatArray,
+    gap: FloatArray,
+    support: FloatArray,
+    indent: FloatArray,
+    gel: FloatArray,
+    lab_s: LabelArray,
+    labels: LabelArray,
+    speckle: ComplexArray,
+) -> None:
+    """Tissue (``labels``) and scatter (``speckle``) on the display grid for a block of lines,
+    written into those rows of the frame (see :func:`scanline_properties`).
+
+    Gathers go through flat indices into the block (one ``take`` each, no per-call offsets),
+    and the time of flight is an integer prefix sum (see :class:`_Tables`).
+    """
+    du = probe.sample_spacing_m
+    n_lines, n_samples = origins.shape[0], probe.n_samples
+    tab = _tables(medium.tissues, probe)
+    steps, display_index = _sample_grid(probe)
+    n_phys = steps.size
+    sup32 = support.astype(np.float32)[:, None]
+    ind32 = indent.astype(np.float32)[:, None]
+    gel32 = gel.astype(np.float32)[:, None]
+
+    # Physical path below the face -> undeformed depth -> the undeformed sample holding it.
+    s_phys = _compress(steps[None, :] - gel32, sup32, ind32)
+    k_near = np.multiply(s_phys, np.float32(1.0 / du))
+    np.floor(k_near, out=k_near)
+    need = int(k_near.max()) + 1
+    if need > lab_s.shape[1]:
+        extra = (np.arange(lab_s.shape[1], need) + 0.5) * du
+        deeper = medium.tissue_labels_xyz(*_points(origins, dirs, gap[:, None] + extra[None, :]))
+        lab_s = np.concatenate([lab_s, _checked_labels(deeper, medium.tissues, "medium.tissue_labels_xyz")], axis=1)
+    # Flat sample numbers stay below 2**24, so they are exact in float32.  Gel above the skin
+    # (s < 0) reads some other sample (a wrapped lookup) and is relabelled right after.
+    k_near += (np.arange(n_lines, dtype=np.float32) * np.float32(lab_s.shape[1]))[:, None]
+    lab_r = _lookup(lab_s.reshape(-1), k_near.astype(np.int32))
+    lab_r[s_phys < 0.0] = TissueId.GEL
+
+    # Time of flight: display position (in samples) of each physical sample; display sample
+    # i shows the last physical sample that arrives no later than i (arrival rounded up,
+    # less 1e-9 samples).  ``flat`` counts, for each display sample, the physical samples of
+    # the block that arrive by then (all of the earlier lines': they spill into one extra bin
+    # per line), which is the flat index of the one it shows.
+    one = 1 << tab.tof_bits
+    slow = _lookup(tab.slowness_fixed, lab_r)
+    arrival = np.cumsum(slow, axis=1)
+    arrival -= slow
+    bins = arrival + np.int64(one - 1 - round(1e-9 * one))
+    bins >>= tab.tof_bits
+    np.minimum(bins, n_samples, out=bins)
+    bins += (np.arange(n_lines, dtype=np.int64) * (n_samples + 1))[:, None]
+    counts = np.bincount(bins.reshape(-1), minlength=n_lines * (n_samples + 1))
+    counts[0] -= 1  # so that the running count is the index (sample 0 always arrives in bin 0)
+    flat = np.cumsum(counts).reshape(n_lines, n_samples + 1)[:, :n_samples]
+    _lookup(lab_r.reshape(-1), flat, out=labels)
+
+    # Exact physical depth of each display sample, back to undeformed tissue coordinates.
+    labels_i = labels.astype(np.intp)
+    frac = _lookup(arrival.reshape(-1), flat).astype(np.float64)
+    frac *= 2.0**-tab.tof_bits
+    np.subtract(display_index, frac, out=frac)
+    frac *= _lookup(tab.speed_ratio, labels_i)
+    flat -= (np.arange(n_lines, dtype=np.int64) * n_phys)[:, None]  # now the sample within its line
+    frac += flat
+    frac *= du
+    t_phys = frac.astype(np.float32)
+    t_phys -= gel32
+    s = _compress(t_phys, sup32, ind32)
+    x, y, z = _points(origins, dirs, gap[:, None] + s)
+    # Nothing scatters in front of the skin (gel has no scatterers; this makes it exact).
+    _speckle(x, y, z, labels_i, medium.tissues, probe, medium.speckle_seed, keep=t_phys >= 0.0, out=speckle)
+
+
+
+def first_bone_index(labels: LabelArray, tissues: tuple[Tissue, ...]) -> NDArray[np.intp]:
+    """Display sample where each line first enters bone, -1 where it never does."""
+    bone = _is_bone(labels, tissues)
+    return np.asarray(np.where(bone.any(axis=-1), np.argmax(bone, axis=-1), -1), dtype=np.intp)
+
+
+
+def _is_bone(labels: LabelArray, tissues: tuple[Tissue, ...]) -> BoolArray:
+    """Whether each label is a bone tissue: one comparison when a single tissue is bone."""
+    bones = [k for k, t in enumerate(tissues) if t.is_bone]
+    if len(bones) == 1:
+        return np.equal(labels, bones[0])
+    return np.take(np.array([t.is_bone for t in tissues]), labels)
