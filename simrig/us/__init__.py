@@ -39,7 +39,14 @@ from simrig.us.display import NOISE_LEVEL, envelope, envelope_from_rf, log_compr
 from simrig.us.echo import SCATTER_AMPLITUDE, echo_amplitudes, incidence_weights
 from simrig.us.geometry import ProbeGeometry, probe_pose, scanline_geometry
 from simrig.us.phantoms import Medium, Phantom, PhantomBox, homogeneous_tissue
-from simrig.us.properties import ScanlineProperties, extra_push_m, first_bone_index, scanline_properties
+from simrig.us.properties import (
+    ScanlineProperties,
+    displacement_m,
+    extra_push_m,
+    first_bone_index,
+    scanline_properties,
+    support_envelope_m,
+)
 from simrig.us.reference import render_frame_reference
 from simrig.us.render import Frame, render_frame
 from simrig.us.speckle import speckle_field
@@ -57,6 +64,7 @@ __all__ = [
     "ScanlineProperties",
     "apply_psf",
     "axial_sigma_m",
+    "displacement_m",
     "echo_amplitudes",
     "envelope",
     "envelope_from_rf",
@@ -73,5 +81,6 @@ __all__ = [
     "scanline_geometry",
     "scanline_properties",
     "speckle_field",
+    "support_envelope_m",
     "time_gain",
 ]

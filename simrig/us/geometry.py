@@ -50,6 +50,7 @@ class ProbeGeometry:
     coupling_gap_per_n_m: float = 0.25e-3  # ... plus this per newton of force
     contact_force_n: float = 0.05  # below this the probe is not on the patient: black
     max_strain: float = 0.85  # cap on the compression of a tissue column
+    support_spread: float = 1.0  # depth per lateral distance of the bone's hold (support_envelope_m)
     bone_label_thickness_m: float = 0.0006  # of the visible-bone mask below the surface
 
     def __post_init__(self) -> None:

@@ -61,6 +61,38 @@ def extra_push_m(
 
 
 
+def support_envelope_m(support_m: FloatArray, probe: ProbeGeometry) -> FloatArray:
+    """Depth at which each line's tissue is held still: the bone under it, or a neighbour's bone
+    reached along a cone of slope ``probe.support_spread`` (depth per lateral distance).
+
+    Why: with the per-line support of the seed's eq. 7.1 the displacement jumps where a line
+    leaves the bone (vertical steps at bone edges, and at 15 N a spinous tip drawn above its
+    neighbours' fat).  The seed's own augmentation (ch. 7.2.1) smooths that step with a
+    half-Gaussian; a lower envelope ``min_k (S_k + |x_j - x_k| * spread)`` does the same with
+    the guarantee that matters: it is never deeper than the line's own bone, so every bone
+    sample keeps the full displacement of the probe (rigid), and it is continuous (Lipschitz
+    with slope ``spread``), so the field has no steps.  Within a line the map stays monotone
+    (see :func:`_compress`): nothing crosses.  ``spread`` 1.0 (a 45 degree cone) is the load
+    spread of an elastic layer on a rigid punch (Boussinesq: stress spreads at about 45 degrees);
+    0 gives back the per-line model.
+    """
+    s = np.asarray(support_m, dtype=np.float64)
+    if probe.support_spread <= 0.0 or s.size < 2:
+        return s.copy()
+    x = np.arange(s.size) * probe.line_pitch_m * probe.support_spread
+    return np.asarray(np.min(s[None, :] + np.abs(x[:, None] - x[None, :]), axis=1), dtype=np.float64)
+
+
+def displacement_m(props: ScanlineProperties, probe: ProbeGeometry) -> FloatArray:
+    """Downward displacement (world) of the tissue at each undeformed depth below the skin,
+    ``(n_lines, n_depths)`` on the display sample grid: ``w (1 - s / S)`` above the support,
+    0 at and below it (the bone does not move; the probe comes to it)."""
+    s = np.arange(probe.n_samples) * probe.sample_spacing_m
+    w = props.indentation_m[:, None]
+    sup = props.support_m[:, None]
+    return np.asarray(np.where(s[None, :] < sup, w * (1.0 - s[None, :] / sup), 0.0), dtype=np.float64)
+
+
 def _compress(t_m: Float32Array, support_m: Float32Array, indent_m: Float32Array) -> Float32Array:
     """Undeformed depth below the skin of the point now ``t_m`` below the face (eq. 7.1).
 
@@ -138,7 +170,7 @@ def scanline_properties(
         bone = _is_bone(lab_s[:, :n_support], medium.tissues)
         support[sl] = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * du, SUPPORT_DEPTH_M)
         undeformed.append(lab_s)
-    support = np.maximum(support, du)
+    support = support_envelope_m(np.maximum(support, du), probe)
 
     tol = probe.coupling_gap_m + probe.coupling_gap_per_n_m * force_n
     # Only a face on (or bridged by gel to) the skin can carry the force: a lifted probe with a

@@ -14,7 +14,7 @@ from simrig.us.display import NOISE_LEVEL, _electronic_noise, log_compress, time
 from simrig.us.echo import _REVERB_MIN_DEPTH_M, _REVERB_WINDOW_M, SCATTER_AMPLITUDE
 from simrig.us.geometry import ProbeGeometry, _physical_samples, _points, _undeformed_samples, _world_lines
 from simrig.us.phantoms import Medium
-from simrig.us.properties import ScanlineProperties, _no_contact, extra_push_m
+from simrig.us.properties import ScanlineProperties, _no_contact, extra_push_m, support_envelope_m
 from simrig.us.render import Frame, _assemble
 from simrig.us.speckle import speckle_field
 
@@ -66,6 +66,7 @@ def render_frame_reference(
                 support[j] = k * du
                 break
         support[j] = max(support[j], du)
+    support = support_envelope_m(support, probe)
     tol = probe.coupling_gap_m + probe.coupling_gap_per_n_m * force_n
     push = extra_push_m(force_n, gaps, support, probe, medium) if gaps.min() <= tol else 0.0
 
