@@ -34,11 +34,31 @@ than ``contact_force_n`` give no signal: black.
 independently, for benchmarks and for checking the fast path.
 """
 
-from simrig.us.beam import apply_psf, axial_sigma_m, lateral_beam_sigma_m
-from simrig.us.display import NOISE_LEVEL, envelope, envelope_from_rf, log_compress, scan_convert, time_gain
+from simrig.us.beam import apply_psf, axial_sigma_m, elevation_sigma_m, lateral_beam_sigma_m
+from simrig.us.coupling import coupling_amplitude, dry_patch_field
+from simrig.us.display import (
+    NOISE_LEVEL,
+    SESSION_RANGES,
+    draw_session_settings,
+    envelope,
+    envelope_from_rf,
+    log_compress,
+    scan_convert,
+    time_gain,
+)
 from simrig.us.echo import SCATTER_AMPLITUDE, echo_amplitudes, incidence_weights
 from simrig.us.geometry import ProbeGeometry, probe_pose, scanline_geometry
-from simrig.us.phantoms import Medium, Phantom, PhantomBox, homogeneous_tissue
+from simrig.us.phantoms import (
+    CH8_PHANTOMS,
+    TABLE_8_1,
+    Medium,
+    Phantom,
+    PhantomBox,
+    PhantomPrimitive,
+    ch8_phantom,
+    ch8_tissues,
+    homogeneous_tissue,
+)
 from simrig.us.properties import (
     ScanlineProperties,
     displacement_m,
@@ -53,19 +73,29 @@ from simrig.us.speckle import speckle_field
 from simrig.us.tables import SLICE_THICKNESS_M
 
 __all__ = [
+    "CH8_PHANTOMS",
     "NOISE_LEVEL",
     "SCATTER_AMPLITUDE",
+    "SESSION_RANGES",
     "SLICE_THICKNESS_M",
+    "TABLE_8_1",
     "Frame",
     "Medium",
     "Phantom",
     "PhantomBox",
+    "PhantomPrimitive",
     "ProbeGeometry",
     "ScanlineProperties",
     "apply_psf",
     "axial_sigma_m",
+    "ch8_phantom",
+    "ch8_tissues",
+    "coupling_amplitude",
     "displacement_m",
+    "draw_session_settings",
+    "dry_patch_field",
     "echo_amplitudes",
+    "elevation_sigma_m",
     "envelope",
     "envelope_from_rf",
     "extra_push_m",

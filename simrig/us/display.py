@@ -4,6 +4,7 @@ conversion."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -28,9 +29,13 @@ def envelope_from_rf(rf: FloatArray, axis: int = -1) -> FloatArray:
 
 
 def time_gain(probe: ProbeGeometry) -> Float32Array:
-    """Time-gain compensation per display sample: ``2 tgc f depth`` dB, capped."""
+    """Time-gain compensation per display sample: ``2 tgc f depth`` dB, capped, plus the
+    sonographer's slider offsets (linear between sliders spread evenly over the depth)."""
     depth_cm = np.arange(probe.n_samples) * probe.sample_spacing_m * 100.0
     db = np.minimum(2.0 * probe.tgc_db_cm_mhz * probe.center_frequency_hz / 1e6 * depth_cm, probe.tgc_max_db)
+    if probe.tgc_sliders_db:
+        at = np.linspace(0.0, depth_cm[-1], len(probe.tgc_sliders_db))
+        db = db + np.interp(depth_cm, at, np.asarray(probe.tgc_sliders_db, dtype=np.float64))
     return np.asarray(10.0 ** ((db + probe.gain_db) / 20.0), dtype=np.float32)
 
 
@@ -148,3 +153,36 @@ def scan_convert(
     interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
     out = cv2.remap(np.ascontiguousarray(image), map_x, map_y, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return np.asarray(out, dtype=np.uint8)
+
+
+#: Ranges of the per-session draw (:func:`draw_session_settings`), each ``(low, high)``.
+SESSION_RANGES: dict[str, tuple[float, float]] = {
+    "gain_db": (-6.0, 6.0),
+    "dynamic_range_db": (50.0, 72.0),
+    "tgc_db_cm_mhz": (0.45, 0.9),
+    "tgc_slider_db": (-4.0, 4.0),
+    "gel_dryness": (0.0, 0.6),
+}
+
+
+def draw_session_settings(probe: ProbeGeometry, rng: np.random.Generator) -> ProbeGeometry:
+    """``probe`` with the settings a sonographer (or a preset) changes from session to session.
+
+    Why: a fixed gain, TGC and dynamic range make every subject's grey levels identical, which
+    a classifier learns.  Ranges (:data:`SESSION_RANGES`): overall gain +-6 dB and dynamic range
+    50-72 dB span the presets of musculoskeletal/spine exams on clinical scanners (typical
+    defaults 60-66 dB); the TGC slope 0.45-0.9 dB/cm/MHz brackets soft tissue's 0.5-0.8
+    (Szabo 2014, Table 4.6); eight sliders set within +-4 dB, as a user levels the image;
+    gel dryness 0-0.6 of the coupling model's deepest dry patch (:mod:`simrig.us.coupling`).
+    Everything comes from ``rng`` (seeded by the caller), so a session is reproducible."""
+    lo, hi = SESSION_RANGES["tgc_slider_db"]
+    sliders = tuple(float(v) for v in rng.uniform(lo, hi, 8))
+    return replace(
+        probe,
+        gain_db=float(rng.uniform(*SESSION_RANGES["gain_db"])),
+        dynamic_range_db=float(rng.uniform(*SESSION_RANGES["dynamic_range_db"])),
+        tgc_db_cm_mhz=float(rng.uniform(*SESSION_RANGES["tgc_db_cm_mhz"])),
+        tgc_sliders_db=sliders,
+        gel_dryness=float(rng.uniform(*SESSION_RANGES["gel_dryness"])),
+        gel_seed=int(rng.integers(0, 2**31 - 1)),
+    )

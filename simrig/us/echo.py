@@ -21,6 +21,7 @@ from simrig.us._util import (
     _read_only,
 )
 from simrig.us.beam import _psf
+from simrig.us.elevation import mix_side_slices
 from simrig.us.geometry import ProbeGeometry
 from simrig.us.properties import ScanlineProperties
 from simrig.us.tables import _LOSS_BITS, _tables
@@ -90,7 +91,13 @@ def echo_amplitudes(props: ScanlineProperties, tissues: tuple[Tissue, ...], prob
         _echo_block(
             props.labels[sl], props.speckle[sl], props.first_bone[sl], weights[sl], tissues, probe, echo[sl], spec[sl]
         )
+    mix_side_slices(
+        echo, spec, props.labels, props.speckle, props.first_bone, weights, props.side_rows, tissues, probe,
+        _scatter_scale(probe),
+    )
     _add_reverberation(echo, spec, probe)
+    if props.coupling is not None:
+        echo *= props.coupling[:, None]
     echo[~props.coupled] = 0.0
     return echo
 

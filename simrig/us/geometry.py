@@ -35,6 +35,12 @@ class ProbeGeometry:
     tx_aperture_m: float = 0.012  # active transmit sub-aperture
     rx_f_number: float = 1.5  # dynamic receive focusing ...
     rx_aperture_max_m: float = 0.0128  # ... until 64 elements of 0.2 mm are open
+    apodization_widening: float = 1.5  # main lobe of an apodized (Hann) aperture vs a uniform one
+    side_lobe_energy_db: float = -25.0  # two-way integrated side-lobe and clutter energy (beam.py)
+    side_lobe_width: float = 8.0  # side-lobe pedestal width, in main-lobe widths
+    display_filter_samples: float = 0.6  # envelope anti-alias filter before decimation (sigma, samples)
+    elevation_aperture_m: float = 0.004  # elevation lens aperture ...
+    elevation_focus_m: float = 0.020  # ... and its fixed focus: the slice thickness (beam.py)
     steer_deg: float = 0.0
     apex_distance_m: float = math.inf  # virtual apex behind the face; inf: parallel lines
     assumed_sound_speed_m_s: float = 1540.0  # c0 of the beamformer and the display
@@ -42,12 +48,15 @@ class ProbeGeometry:
     tgc_max_db: float = 60.0
     gain_db: float = 0.0
     dynamic_range_db: float = 60.0  # of the log compression below full scale (1.0)
+    tgc_sliders_db: tuple[float, ...] = ()  # per-depth slider offsets, equally spaced over the depth
     transducer_reflection: float = 0.35  # amplitude reflection of the face: reverberation
     reverberation_orders: int = 2
     bone_diffuse_fraction: float = 0.03  # echo of a bone surface seen edge-on ...
     bone_specular_exponent: float = 4.0  # ... rising as cos(incidence)^p towards normal
     coupling_gap_m: float = 0.5e-3  # gel bridges this much between face and skin ...
     coupling_gap_per_n_m: float = 0.25e-3  # ... plus this per newton of force
+    gel_dryness: float = 0.0  # 0 fresh gel .. 1 dry: depth of the dry patches (coupling.py)
+    gel_seed: int = 0  # where on the skin the gel is thin (one pattern per session)
     contact_force_n: float = 0.05  # below this the probe is not on the patient: black
     max_strain: float = 0.85  # cap on the compression of a tissue column
     support_spread: float = 1.0  # depth per lateral distance of the bone's hold (support_envelope_m)
@@ -67,6 +76,26 @@ class ProbeGeometry:
     def linear(cls, **overrides: float | int | str) -> ProbeGeometry:
         """The L8-3 in its purely linear mode (seed Datasets I-II, transverse)."""
         return replace(cls(), **overrides)  # type: ignore[arg-type]
+
+    @classmethod
+    def ch8_linear(cls, **overrides: float | int | str) -> ProbeGeometry:
+        """The planning chapter's simulated probe (seed ch. 8.3.1): linear, 32.5 mm wide, 2 MHz,
+        10 cm deep, focus at 2.5 cm.  Lines and samples as the authors' simulator (64 x 250) are
+        too coarse to show speckle; 128 x 512 keeps one line per 0.25 mm."""
+        base = cls(
+            n_lines=128,
+            n_samples=512,
+            aperture_m=0.0325,
+            depth_m=0.100,
+            center_frequency_hz=2e6,
+            focal_depth_m=0.025,
+            tx_aperture_m=0.0325 / 2.0,
+            rx_aperture_max_m=0.0325,
+            elevation_aperture_m=0.008,
+            elevation_focus_m=0.04,
+            tgc_db_cm_mhz=0.6,
+        )
+        return replace(base, **overrides)  # type: ignore[arg-type]
 
     @classmethod
     def trapezoidal(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -9,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from simrig.patient import TISSUES, Tissue, TissueId
-from simrig.us._util import FloatArray, LabelArray
+from simrig.us._util import BoolArray, FloatArray, LabelArray
 
 
 class Medium(Protocol):
@@ -46,6 +47,34 @@ class PhantomBox:
 
 
 @dataclass(frozen=True)
+class PhantomPrimitive:
+    """A rotated block of one tissue: centre, half extents and rotation (degrees about the
+    patient z, then y, then x axes, applied to the block's own frame), patient-frame metres.
+
+    Why: the planning chapter's phantoms (seed Fig. 8.1) include two non-parallel beams, which
+    axis-aligned boxes cannot make."""
+
+    label: int
+    centre_m: tuple[float, float, float]
+    half_m: tuple[float, float, float]
+    rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def inside(self, x: FloatArray, y: FloatArray, z: FloatArray) -> BoolArray:
+        rz, ry, rx = (math.radians(a) for a in self.rotation_deg)
+        cz, sz, cy, sy, cx, sx = math.cos(rz), math.sin(rz), math.cos(ry), math.sin(ry), math.cos(rx), math.sin(rx)
+        rot_z = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+        rot_y = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+        rot_x = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+        world_from_box = rot_z @ rot_y @ rot_x
+        d = [np.asarray(x) - self.centre_m[0], np.asarray(y) - self.centre_m[1], np.asarray(z) - self.centre_m[2]]
+        inside = np.ones(np.shape(d[0]), dtype=bool)
+        for axis in range(3):  # box coordinate = world_from_box.T @ d
+            local = world_from_box[0, axis] * d[0] + world_from_box[1, axis] * d[1] + world_from_box[2, axis] * d[2]
+            inside &= np.abs(local) < self.half_m[axis]
+        return inside
+
+
+@dataclass(frozen=True)
 class Phantom:
     """A flat-topped calibration phantom: background tissue with blocks, surface at ``z = 0``.
 
@@ -54,7 +83,7 @@ class Phantom:
     """
 
     background: int = int(TissueId.MUSCLE)
-    boxes: tuple[PhantomBox, ...] = ()
+    boxes: tuple[PhantomBox | PhantomPrimitive, ...] = ()
     tissues: tuple[Tissue, ...] = TISSUES
     speckle_seed: int = 0
     soft_tissue_modulus_pa: float = 1e12
@@ -74,6 +103,9 @@ class Phantom:
         x, y, z = np.broadcast_arrays(np.asarray(x_m), np.asarray(y_m), np.asarray(z_m))
         labels = np.full(x.shape, self.background, dtype=np.int8)
         for box in self.boxes:
+            if isinstance(box, PhantomPrimitive):
+                labels[box.inside(x, y, z)] = box.label
+                continue
             (x0, y0, z0), (x1, y1, z1) = box.lo_m, box.hi_m
             inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1) & (z >= z0) & (z < z1)
             labels[inside] = box.label
@@ -96,3 +128,67 @@ def homogeneous_tissue(
         "phantom", 1.60, sound_speed_m_s, attenuation_db_cm_mhz, density_mm3, 1.0, (1e-4, 1e-4, 1e-4)
     )
     return tuple(table)
+
+
+# --------------------------------------------------------------------------- seed ch. 8
+
+#: Seed Table 8.1 (the planning chapter's ImFusion simulation): (impedance, speed of sound,
+#: attenuation).  The table prints impedances of 0.149 and 0.163 for water and soft tissue
+#: under "MRayl", a tenth of the physical 1.49 and 1.63 MRayl: read as units of 10 MRayl (the
+#: ratios, which set every reflection, are as printed).  Attenuation in dB/cm/MHz.
+TABLE_8_1: dict[str, tuple[float, float, float]] = {
+    "phantom": (6.12, 3600.0, 7.9),
+    "water": (1.49, 1492.0, 0.019),
+    "soft_tissue": (1.63, 1540.0, 0.54),
+}
+
+#: Labels the ch. 8 tissue table adds after the standard rows.
+CH8_PHANTOM, CH8_WATER, CH8_SOFT = len(TISSUES), len(TISSUES) + 1, len(TISSUES) + 2
+
+
+def ch8_tissues() -> tuple[Tissue, ...]:
+    """The standard tissue table plus the three materials of seed Table 8.1.
+
+    The phantom material is "highly reflective, comparable with bone" (ch. 8.3.1): a bone
+    (``is_bone``: its surface is specular, it shadows).  Water has no scatterers (anechoic);
+    the soft-tissue-like medium scatters like muscle without fibres."""
+    z, c, a = TABLE_8_1["phantom"]
+    phantom = Tissue("ch8_phantom", z, c, a, 5000.0, 1.0, is_bone=True)
+    z, c, a = TABLE_8_1["water"]
+    water = Tissue("ch8_water", z, c, a, 0.0, 0.0)
+    z, c, a = TABLE_8_1["soft_tissue"]
+    soft = Tissue("ch8_soft_tissue", z, c, a, 5000.0, 1.0, (1e-4, 1e-4, 1e-4))
+    return (*TISSUES, phantom, water, soft)
+
+
+#: The four phantoms of seed Fig. 8.1, as rotated blocks of the phantom material (metres, the
+#: surface at z = 0, y along the sweep).  The figure gives shapes, not sizes: these fit the
+#: planner's 8 x 10 x 6 voxel volume under a 32.5 mm probe at 10 cm depth.
+CH8_PHANTOMS: dict[str, tuple[PhantomPrimitive, ...]] = {
+    "square": (PhantomPrimitive(CH8_PHANTOM, (0.0, 0.0, -0.040), (0.010, 0.010, 0.010)),),
+    "two_plates": (
+        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.012, -0.030), (0.014, 0.008, 0.0015)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.012, -0.050), (0.014, 0.008, 0.0015)),
+    ),
+    "parallel_beams": (
+        PhantomPrimitive(CH8_PHANTOM, (-0.007, 0.0, -0.035), (0.0025, 0.030, 0.0025)),
+        PhantomPrimitive(CH8_PHANTOM, (0.007, 0.0, -0.035), (0.0025, 0.030, 0.0025)),
+    ),
+    "non_parallel_beams": (
+        PhantomPrimitive(CH8_PHANTOM, (-0.007, 0.0, -0.035), (0.0025, 0.030, 0.0025), (12.0, 0.0, 0.0)),
+        PhantomPrimitive(CH8_PHANTOM, (0.007, 0.0, -0.045), (0.0025, 0.030, 0.0025), (-12.0, 0.0, 10.0)),
+    ),
+}
+
+
+def ch8_phantom(name: str, medium: str = "soft_tissue", *, speckle_seed: int = 0) -> Phantom:
+    """One of seed Fig. 8.1's phantoms (:data:`CH8_PHANTOMS`) in water or the soft-tissue-like
+    medium of Table 8.1 (rigid: a phantom does not compress)."""
+    if name not in CH8_PHANTOMS:
+        raise ValueError(f"phantom {name!r}: one of {sorted(CH8_PHANTOMS)}")
+    background = {"water": CH8_WATER, "soft_tissue": CH8_SOFT}.get(medium)
+    if background is None:
+        raise ValueError(f"medium {medium!r}: 'water' or 'soft_tissue'")
+    return Phantom(
+        background=background, boxes=CH8_PHANTOMS[name], tissues=ch8_tissues(), speckle_seed=speckle_seed
+    )

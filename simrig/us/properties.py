@@ -18,6 +18,8 @@ from simrig.us._util import (
     _line_blocks,
     _lookup,
 )
+from simrig.us.coupling import coupling_amplitude
+from simrig.us.elevation import side_slices
 from simrig.us.geometry import ProbeGeometry, _points, _sample_grid, _undeformed_samples, _world_lines
 from simrig.us.phantoms import Medium
 from simrig.us.speckle import _speckle
@@ -126,6 +128,21 @@ class ScanlineProperties:
     gel_m: FloatArray
     first_bone: NDArray[np.intp]
     in_contact: bool
+    side_rows: NDArray[np.intp] | None = None  # elevation side slices' first bone rows (elevation.py)
+    coupling: Float32Array | None = None  # two-way amplitude factor per line (coupling.py)
+
+
+def line_coupling(
+    medium: Medium, origins: FloatArray, dirs: FloatArray, gel_m: FloatArray, force_n: float, probe: ProbeGeometry
+) -> Float32Array:
+    """:func:`simrig.us.coupling.coupling_amplitude` with the skin normal under each line."""
+    x, y = origins[:, 0], origins[:, 1]
+    h = 1e-3
+    dzdx = (medium.skin_z_m(x + h, y) - medium.skin_z_m(x - h, y)) / (2.0 * h)
+    dzdy = (medium.skin_z_m(x, y + h) - medium.skin_z_m(x, y - h)) / (2.0 * h)
+    normal = np.stack([-dzdx, -dzdy, np.ones_like(dzdx)], axis=1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    return coupling_amplitude(origins, dirs, normal, gel_m, force_n, probe)
 
 
 
@@ -170,7 +187,8 @@ def scanline_properties(
         bone = _is_bone(lab_s[:, :n_support], medium.tissues)
         support[sl] = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * du, SUPPORT_DEPTH_M)
         undeformed.append(lab_s)
-    support = support_envelope_m(np.maximum(support, du), probe)
+    raw_support = np.maximum(support, du)
+    support = support_envelope_m(raw_support, probe)
 
     tol = probe.coupling_gap_m + probe.coupling_gap_per_n_m * force_n
     # Only a face on (or bridged by gel to) the skin can carry the force: a lifted probe with a
@@ -215,7 +233,11 @@ def scanline_properties(
     labels[~coupled] = TissueId.AIR
     speckle[~coupled] = 0.0
     first = first_bone_index(labels, medium.tissues)
-    return ScanlineProperties(labels, speckle, coupled, gap, support, indent, gel, first, True)
+    rows = side_slices(
+        medium, world_from_probe, origins, dirs, gap, raw_support, support, indent, gel, first, coupled, probe
+    )
+    coupling = line_coupling(medium, origins, dirs, gel, force_n, probe)
+    return ScanlineProperties(labels, speckle, coupled, gap, support, indent, gel, first, True, rows, coupling)
 
 
 

@@ -12,9 +12,10 @@ from simrig.us._util import Float32Array, FloatArray, LabelArray
 from simrig.us.beam import _psf
 from simrig.us.display import NOISE_LEVEL, _electronic_noise, log_compress, time_gain
 from simrig.us.echo import _REVERB_MIN_DEPTH_M, _REVERB_WINDOW_M, SCATTER_AMPLITUDE
+from simrig.us.elevation import mix_side_slices, side_slices
 from simrig.us.geometry import ProbeGeometry, _physical_samples, _points, _undeformed_samples, _world_lines
 from simrig.us.phantoms import Medium
-from simrig.us.properties import ScanlineProperties, _no_contact, extra_push_m, support_envelope_m
+from simrig.us.properties import ScanlineProperties, _no_contact, extra_push_m, line_coupling, support_envelope_m
 from simrig.us.render import Frame, _assemble
 from simrig.us.speckle import speckle_field
 
@@ -66,6 +67,7 @@ def render_frame_reference(
                 support[j] = k * du
                 break
         support[j] = max(support[j], du)
+    raw_support = support.copy()
     support = support_envelope_m(support, probe)
     tol = probe.coupling_gap_m + probe.coupling_gap_per_n_m * force_n
     push = extra_push_m(force_n, gaps, support, probe, medium) if gaps.min() <= tol else 0.0
@@ -74,6 +76,7 @@ def render_frame_reference(
     labels = np.zeros((n_lines, n_samples), dtype=np.int8)
     echoes = np.zeros((n_lines, n_samples), dtype=np.complex64)
     specular = np.zeros((n_lines, n_samples), dtype=np.float32)
+    speckles = np.zeros((n_lines, n_samples), dtype=np.complex64)
     coupled = np.zeros(n_lines, dtype=bool)
     indent = np.zeros(n_lines)
     gel = np.zeros(n_lines)
@@ -115,6 +118,7 @@ def render_frame_reference(
             probe,
         )
         scat[t_phys < 0.0] = 0.0
+        speckles[j] = scat
 
         z = np.array([z_tab[q] for q in lab])
         z_prev = np.concatenate([[z_tab[TissueId.GEL]], z[:-1]])
@@ -136,11 +140,21 @@ def render_frame_reference(
                 first[j] = i
                 break
     weights = _incidence_weights_reference(first, probe)
-    k_min = math.ceil(_REVERB_MIN_DEPTH_M / du)
     for j in range(n_lines):
         if first[j] >= 0:
             specular[j, first[j]] *= weights[j]
         echoes[j] += specular[j]
+    # Elevation side slices: the same functions as the fast path (elevation.py).
+    rows = side_slices(
+        medium, world_from_probe, origins, dirs, gaps, raw_support, support, indent, gel, first, coupled, probe
+    )
+    mix_side_slices(
+        echoes, specular, labels, speckles, first, weights.astype(np.float32), rows, tissues, probe,
+        (SCATTER_AMPLITUDE * diffuse_norm).astype(np.float32),
+    )
+    coupling = line_coupling(medium, origins, dirs, gel, force_n, probe)
+    k_min = math.ceil(_REVERB_MIN_DEPTH_M / du)
+    for j in range(n_lines):
         strongest = k_min + int(np.argmax(np.abs(specular[j, k_min:])))
         a_b = specular[j, strongest]
         k_win = math.ceil(_REVERB_WINDOW_M / du)
@@ -151,6 +165,7 @@ def render_frame_reference(
             shift = order * strongest
             if shift < n_samples:
                 echoes[j, shift:] += (probe.transducer_reflection * a_b) ** order * patch[: n_samples - shift]
+        echoes[j] *= coupling[j]
         if not coupled[j]:
             echoes[j] = 0.0
 

@@ -41,6 +41,7 @@ class _Tables:
     # Per (above, below) pair: amplitude reflection rho = (Z2 - Z1) / (Z2 + Z1) as the real part
     # and transmission 1 - R (once down and once back) as the imaginary part: one lookup for both.
     pair_rho_t: ComplexArray
+    atten_np: Float32Array  # two-way attenuation per display sample of each label, nepers
     pair_step_fixed: NDArray[np.int64]  # log transmission less the lower tissue's attenuation, 2**-_LOSS_BITS Np
 
 
@@ -79,5 +80,6 @@ def _tables(tissues: tuple[Tissue, ...], probe: ProbeGeometry) -> _Tables:
         fascicle_sigma=np.array([t.fascicle_contrast for t in tissues], dtype=np.float32),
         striated_inv_cell=np.float32(striated.pop()) if len(striated) == 1 else None,
         pair_rho_t=(rho.ravel() + 1j * (1.0 - refl).ravel()).astype(np.complex64),
+        atten_np=atten_np,
         pair_step_fixed=np.rint(step.astype(np.float64) * 2.0**_LOSS_BITS).astype(np.int64),
     )

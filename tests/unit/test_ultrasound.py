@@ -259,8 +259,10 @@ def test_lateral_beam_is_narrowest_near_the_focus() -> None:
     sigma = lateral_beam_sigma_m(depth, LINEAR)
     assert abs(depth[np.argmin(sigma)] - LINEAR.focal_depth_m) < 0.006
     assert sigma[-1] > 1.5 * sigma.min()
-    slower = replace(LINEAR, center_frequency_hz=5e6)
-    assert axial_sigma_m(slower) > 1.4 * axial_sigma_m(LINEAR)
+    pulse_only = replace(LINEAR, display_filter_samples=0.0)
+    slower = replace(pulse_only, center_frequency_hz=5e6)
+    assert axial_sigma_m(slower) > 1.4 * axial_sigma_m(pulse_only)
+    assert axial_sigma_m(LINEAR) > 1.5 * axial_sigma_m(pulse_only)  # the display filter: not one pixel
 
 
 def test_baseband_envelope_equals_hilbert_envelope_of_rf() -> None:

@@ -1,0 +1,210 @@
+"""Elevation partial volume: the slice has a thickness, so a bone that covers only part of it
+echoes partly and shadows partly, and its edges are soft.
+
+Model (an argued approximation, cheaper than rendering several slices): the two-way elevation
+profile (:func:`simrig.us.beam.elevation_sigma_m`, 0.5-3 mm FWHM for an L8-3-like lens) is
+sampled at three sub-slices, ``y = 0, +-sqrt(3) sigma`` with weights 2/3, 1/6, 1/6 (Gauss-Hermite
+quadrature of the Gaussian profile).  The centre slice is the full render.  For each side slice
+only the first bone along each line is looked up (every ``_LINE_STRIDE``-th line, interpolated
+across: bone surfaces are smooth on that scale); where a side slice meets bone at another depth
+than the centre slice, its echo is the centre slice's soft tissue continued down to its own
+bone, that bone's specular echo, and shadow below.  Soft tissue above the bone is taken from
+the centre slice (its speckle decorrelates over a slice thickness in reality; sharing it keeps
+the speckle statistics of the centre slice, which is what the tests of ch. 5 check).
+
+What it gives: a bone surface sloping in elevation echoes at several depths (a thicker, softer
+bone echo), a bone edge oblique to the slice blurs laterally by about the slice thickness, and
+tissue shows faintly beside a bone that only part of the slice meets.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from simrig.patient import SUPPORT_DEPTH_M, Tissue
+from simrig.us._util import BoolArray, ComplexArray, Float32Array, FloatArray, _as_matrix, _checked_labels
+from simrig.us.beam import elevation_sigma_m
+from simrig.us.geometry import ProbeGeometry, _points
+from simrig.us.phantoms import Medium
+from simrig.us.tables import _LOSS_BITS, _tables
+
+#: Gauss-Hermite nodes (in sigmas) and weights of the side slices; the centre has the rest.
+SIDE_NODES = (-math.sqrt(3.0), math.sqrt(3.0))
+SIDE_WEIGHT = 1.0 / 6.0
+CENTRE_WEIGHT = 1.0 - 2.0 * SIDE_WEIGHT
+#: Side slices are looked up on every this many lines (the bone surface is interpolated between).
+_LINE_STRIDE = 4
+#: Display depth per physical depth for lines whose centre slice meets no bone (c0 / soft tissue).
+_SOFT_DISPLAY_RATIO = 1540.0 / 1560.0
+
+
+def side_slice_bone_depths_m(
+    medium: Medium,
+    world_from_probe: object,
+    origins: FloatArray,
+    dirs: FloatArray,
+    gap_m: FloatArray,
+    support_m: FloatArray,
+    probe: ProbeGeometry,
+) -> FloatArray:
+    """Undeformed depth below the skin of the first bone in each side slice, ``(2, n_lines)``
+    (inf: none within the support depth).  ``support_m`` is the centre slice's own (raw)
+    bone depth per line, which sets the slice half-thickness used at that line."""
+    n_lines = origins.shape[0]
+    du = probe.sample_spacing_m
+    coarse = np.unique(np.r_[np.arange(0, n_lines, _LINE_STRIDE), n_lines - 1])
+    y_axis = _as_matrix(world_from_probe)[:3, 1]
+    n_support = round(SUPPORT_DEPTH_M / du)
+    centres = (np.arange(n_support) + 0.5) * du
+    bones = np.array([t.is_bone for t in medium.tissues])
+    sigma = elevation_sigma_m(np.minimum(support_m[coarse], SUPPORT_DEPTH_M), probe)
+    out = np.empty((2, n_lines))
+    x_coarse = coarse.astype(np.float64)
+    x_all = np.arange(n_lines, dtype=np.float64)
+    for j, node in enumerate(SIDE_NODES):
+        shifted = origins[coarse] + (node * sigma)[:, None] * y_axis[None, :]
+        pts = _points(shifted, dirs[coarse], gap_m[coarse, None] + centres[None, :])
+        lab = _checked_labels(medium.tissue_labels_xyz(*pts), medium.tissues, "medium.tissue_labels_xyz")
+        bone = bones[lab]
+        depth = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * du, np.inf)
+        depth = np.maximum(depth, du)
+        # Between two coarse lines with bone: linear; else the nearer coarse line's value.
+        finite = np.isfinite(depth)
+        lin = np.interp(x_all, x_coarse, np.where(finite, depth, 0.0))
+        both = np.interp(x_all, x_coarse, finite.astype(np.float64)) > 0.999
+        nearest = depth[np.clip(np.searchsorted(x_coarse, x_all - _LINE_STRIDE / 2.0), 0, coarse.size - 1)]
+        out[j] = np.where(both, lin, nearest)
+    return out
+
+
+def side_slices(
+    medium: Medium,
+    world_from_probe: object,
+    origins: FloatArray,
+    dirs: FloatArray,
+    gap_m: FloatArray,
+    raw_support_m: FloatArray,
+    support_m: FloatArray,
+    indent_m: FloatArray,
+    gel_m: FloatArray,
+    first_bone: NDArray[np.intp],
+    coupled: BoolArray,
+    probe: ProbeGeometry,
+) -> NDArray[np.intp] | None:
+    """Rows of the side slices' first bone (:func:`side_slice_rows`); None when the probe has
+    no elevation thickness (``elevation_aperture_m`` 0: a plane, as before)."""
+    if probe.elevation_aperture_m <= 0.0:
+        return None
+    side = side_slice_bone_depths_m(medium, world_from_probe, origins, dirs, gap_m, raw_support_m, probe)
+    bone_raw = np.where(raw_support_m < SUPPORT_DEPTH_M, raw_support_m, np.inf)
+    return side_slice_rows(side, first_bone, bone_raw, support_m, indent_m, gel_m, coupled, probe)
+
+
+def side_slice_rows(
+    side_depth_m: FloatArray,
+    first_bone: NDArray[np.intp],
+    raw_support_m: FloatArray,
+    support_m: FloatArray,
+    indent_m: FloatArray,
+    gel_m: FloatArray,
+    coupled: BoolArray,
+    probe: ProbeGeometry,
+) -> NDArray[np.intp]:
+    """Display sample of each side slice's first bone, ``(2, n_lines)``; ``n_samples`` for none.
+
+    The undeformed depth goes through the line's compression (:func:`simrig.us.properties._compress`
+    inverted); the echo time per physical depth is the centre slice's own at its bone (the same
+    tissue above), else that of soft tissue.  Where the side slice meets the bone where the
+    centre slice does, the row is the centre's exactly (no rounding difference)."""
+    n = probe.n_samples
+    du = probe.sample_spacing_m
+
+    def physical(s: FloatArray) -> FloatArray:
+        knee = support_m - indent_m
+        squeezed = s * knee / np.maximum(support_m, 1e-12)
+        return np.asarray(np.where(s < support_m, squeezed, s - indent_m) + gel_m, dtype=np.float64)
+
+    has_bone = (first_bone >= 0) & np.isfinite(raw_support_m)
+    t0 = physical(np.where(has_bone, raw_support_m, 0.0))
+    ratio = np.where(has_bone & (t0 > 0.0), first_bone * du / np.maximum(t0, 1e-12), _SOFT_DISPLAY_RATIO)
+    rows = np.full((2, first_bone.size), n, dtype=np.intp)
+    for j in range(2):
+        s = side_depth_m[j]
+        found = np.isfinite(s) & coupled
+        t = physical(np.where(found, s, 0.0))
+        r = np.rint(t * ratio / du).astype(np.intp)
+        same = found & has_bone & (np.where(found & has_bone, s, 0.0) == np.where(found & has_bone, raw_support_m, 0.0))
+        r = np.where(same, first_bone, r)
+        rows[j] = np.where(found & (r < n), np.maximum(r, 0), n)
+    return rows
+
+
+def mix_side_slices(
+    echo: ComplexArray,
+    spec: Float32Array,
+    labels: NDArray[np.int8],
+    speckle: ComplexArray,
+    first_bone: NDArray[np.intp],
+    weights: Float32Array,
+    rows: NDArray[np.intp] | None,
+    tissues: tuple[Tissue, ...],
+    probe: ProbeGeometry,
+    scatter_scale: Float32Array,
+) -> None:
+    """Replace ``echo`` and ``spec`` (in place) by the elevation-weighted sum of the centre and
+    side slices, on the lines where a side slice meets bone elsewhere (see the module)."""
+    if rows is None:
+        return
+    n = labels.shape[1]
+    r0 = np.where(first_bone >= 0, first_bone, n)
+    lines = np.flatnonzero(np.any(rows != r0[None, :], axis=0))
+    if lines.size == 0:
+        return
+    tab = _tables(tissues, probe)
+    n_lab = len(tissues)
+    bone_label = next(k for k, t in enumerate(tissues) if t.is_bone)
+    lab = labels[lines].astype(np.intp)
+    pair = np.empty_like(lab)
+    pair[:, 0] = 0  # the face is coupled through gel (label 0)
+    pair[:, 1:] = lab[:, :-1]
+    pair *= n_lab
+    pair += lab
+    step = np.take(tab.pair_step_fixed, pair)
+    above = np.cumsum(step, axis=1)
+    above -= step
+    loss = np.exp(above.astype(np.float64) * 2.0**-_LOSS_BITS)
+    transmission = np.take(tab.pair_rho_t, pair).imag.astype(np.float64)
+    i = np.arange(n)[None, :]
+    r0k = r0[lines][:, None]
+    ref = np.clip(r0k - 1, 0, n - 1)
+    # Below the centre slice's bone, the tissue above it continued (its attenuation per sample).
+    lab_above = np.take_along_axis(lab, ref, axis=1)
+    decay = np.exp(-tab.atten_np[lab_above].astype(np.float64) * np.maximum(i - r0k + 1, 0))
+    below = i >= r0k
+    loss_cont = np.where(below, np.take_along_axis(loss, ref, axis=1) * decay, loss)
+    scale = np.where(below, np.take_along_axis(transmission * loss, ref, axis=1) * decay, transmission * loss)
+    tissue = speckle[lines] * (scale * scatter_scale[None, :]).astype(np.float32)
+    new_echo = CENTRE_WEIGHT * echo[lines]
+    new_spec = CENTRE_WEIGHT * spec[lines]
+    rho_to_bone = np.take(tab.pair_rho_t, np.arange(n_lab) * n_lab + bone_label).real
+    for j in range(2):
+        rj = rows[j, lines]
+        same = rj == r0[lines]
+        part = np.where(i < rj[:, None], tissue, 0.0).astype(np.complex64)
+        spike = np.zeros((lines.size, n), dtype=np.float32)
+        hit = np.flatnonzero((rj < n) & ~same)
+        if hit.size:
+            rr = rj[hit]
+            above_label = lab[hit, np.clip(np.minimum(rr, r0[lines][hit]) - 1, 0, n - 1)]
+            # Incidence weight of the line's own bone surface; a line whose centre slice meets no
+            # bone takes half (the side slice sees the bone's flank more than its top).
+            w_inc = np.where(first_bone[lines][hit] >= 0, weights[lines][hit], 0.5)
+            spike[hit, rr] = rho_to_bone[above_label] * loss_cont[hit, rr] * w_inc
+        part += spike
+        new_echo += SIDE_WEIGHT * np.where(same[:, None], echo[lines], part)
+        new_spec += SIDE_WEIGHT * np.where(same[:, None], spec[lines], spike)
+    echo[lines] = new_echo
+    spec[lines] = new_spec
