@@ -37,6 +37,7 @@ from simrig.controller import (
     RobotState,
     quat_to_matrix,
 )
+from simrig.ft_sensor import ForceSensor, ForceSensorSpec
 from simrig.safety import (
     ProbeCommand,
     Refusal,
@@ -55,6 +56,7 @@ from simrig.tissue_contact import (
     face_samples_probe_m,
     tissue_contact,
 )
+from simrig.tissue_models import TissueRealism, TissueState
 
 FloatArray = NDArray[np.float64]
 
@@ -80,6 +82,11 @@ class RigConfig:
 
     The patient frame sits on a table in front of the robot at ``world_from_patient_*``; its
     axes are aligned with the world (patient prone: z up out of the back, y cranial).
+
+    ``force_sensor`` and ``tissue`` default to the ideal sensor and the bare elastic layer, the
+    controller's test bench; :meth:`realistic` gives a real back measured by a real sensor.
+    ``noise_seed`` seeds every random draw of both (sensor noise and drifts, tissue fields), so a
+    config still defines its run bit for bit.
     """
 
     physics_hz: int = 1000
@@ -95,6 +102,23 @@ class RigConfig:
     start_clearance_m: float = 0.001  # tip height above the skin at start
     start_quat_patient_xyzw: tuple[float, float, float, float] = TRANSVERSE_QUAT_XYZW
     ik_seed_joint_positions_rad: tuple[float, ...] = (0.0, 0.6, 0.0, -1.3, 0.0, 1.2, 0.0)
+    force_sensor: ForceSensorSpec = field(default_factory=ForceSensorSpec.ideal)
+    tissue: TissueRealism = field(default_factory=TissueRealism.off)
+    noise_seed: int = 0
+
+    @staticmethod
+    def realistic(sensor: str = "ati_gamma", *, noise_seed: int = 0, breathing: bool = False,
+                  **overrides: object) -> RigConfig:
+        """The seed's rig on a real back: a wrist F/T sensor (``sensor``: a
+        :data:`simrig.ft_sensor.SENSOR_MODELS` name) and every tissue disturbance, breathing
+        only when asked (the seed scans in breath-hold)."""
+        from dataclasses import replace
+
+        from simrig.tissue_models import Breathing
+
+        tissue = replace(TissueRealism(), breathing=Breathing(enabled=breathing))
+        return RigConfig(force_sensor=ForceSensorSpec.named(sensor), tissue=tissue, noise_seed=noise_seed,
+                         **overrides)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         check_rates(self.physics_hz, self.controller.control_hz, self.ft_sensor_hz)
@@ -217,6 +241,14 @@ class RobotSim:
         except Exception:
             pb.disconnect(physicsClientId=self._client)
             raise
+        sensor_seq, tissue_seq = np.random.SeedSequence(cfg.noise_seed).spawn(2)
+        self._sensor: ForceSensor | None = None
+        if not cfg.force_sensor.is_ideal:
+            self._sensor = ForceSensor(cfg.force_sensor, np.random.default_rng(sensor_seq), cfg.ft_sensor_hz,
+                                       ARM_JOINTS, rest.tolist())
+        self._tissue: TissueState | None = None
+        if cfg.tissue.any_enabled:
+            self._tissue = TissueState(cfg.tissue, np.random.default_rng(tissue_seq))
         self._controller = HybridForceImpedanceController(cfg.controller, rest)
         self._safety = SafetySupervisor(cfg.safety, cfg.controller.dt_s)
         self._torques = np.zeros(ARM_JOINTS)
@@ -371,6 +403,28 @@ class RobotSim:
     def patient_from_probe(self) -> Pose:
         return self._patient_from_world @ self.world_from_probe()
 
+    def anatomy_from_probe(self) -> Pose:
+        """The probe relative to the (breathing) anatomy: :meth:`patient_from_probe` with the
+        back's respiratory lift taken off, what an image of the patient is rendered from.  The
+        same pose when breathing is off."""
+        pose = self.patient_from_probe()
+        lift_m = self.surface_lift_m()
+        if lift_m == 0.0:
+            return pose
+        return Pose(pose.position_m - np.array([0.0, 0.0, lift_m]), pose.rotation)
+
+    def surface_lift_m(self) -> float:
+        """How far breathing has lifted the back now (0 without breathing)."""
+        if self._tissue is None or not self._tissue.breathing_enabled:
+            return 0.0
+        self._tissue.begin_step(self.sim_time_ns / NS_PER_S, self._step_ns / NS_PER_S)
+        return self._tissue.surface_lift()[0]
+
+    @property
+    def tissue_state(self) -> TissueState | None:
+        """The realistic back's fields and memory (None for the bare elastic layer)."""
+        return self._tissue
+
     def probe_twist_patient(self) -> FloatArray:
         """(linear m/s, angular rad/s) of the probe tip in the patient frame."""
         kin = self._kin
@@ -444,6 +498,11 @@ class RobotSim:
     def _read_sensor(self) -> ProbeWrench:
         """The tip wrench from the flange reading taken with this step's kinematics, in floats."""
         fx, fy, fz, mx, my, mz = self._kin.sensor_reading
+        if self._sensor is not None:
+            kin = self._kin
+            fx, fy, fz, mx, my, mz = self._sensor.measure(
+                kin.sensor_reading, self.sim_time_ns / NS_PER_S, kin.q_rad.tolist(), kin.qd_rad_s.tolist()
+            )
         rows = self._kin.world_from_probe.rotation.tolist()
         g = self._gravity_world.tolist()
         # weight in the probe frame (R^T g), then the non-gravity force on the probe
@@ -461,6 +520,8 @@ class RobotSim:
         if self.surface is None:
             return
         kin = self._kin
+        if self._tissue is not None:
+            self._tissue.begin_step(self.sim_time_ns / NS_PER_S, self._step_ns / NS_PER_S)
         self._contact = tissue_contact(
             self.surface,
             kin.patient_from_probe,
@@ -468,6 +529,7 @@ class RobotSim:
             kin.angular_velocity_patient_rad_s,
             self.config.contact,
             self._face,
+            self._tissue,
         )
         if self._contact.in_contact:
             w = self._world_from_patient

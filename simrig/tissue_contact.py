@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from simrig.controller import Pose
+from simrig.tissue_models import TissueState
 
 FloatArray = NDArray[np.float64]
 
@@ -260,6 +261,8 @@ class ContactResult:
     normal_force_n: float
     max_penetration_m: float
     contact_fraction: float
+    friction_patient_n: tuple[float, float] = (0.0, 0.0)  # the friction part of force_patient_n[:2]
+    sticking: bool = False  # stick-slip friction: the skin moves with the probe
 
     @property
     def in_contact(self) -> bool:
@@ -323,6 +326,7 @@ def tissue_contact(
     angular_velocity_patient_rad_s: FloatArray,
     config: ContactConfig,
     face_probe_m: FloatArray | None = None,
+    state: TissueState | None = None,
 ) -> ContactResult:
     """Contact force of the tissue on the probe face for one instant; pure numpy.
 
@@ -330,7 +334,16 @@ def tissue_contact(
     are those of the probe tip frame.  ``face_probe_m`` lets a caller reuse the sample grid.
     This runs every physics step (1 kHz) on 45 face samples, so it is written for few numpy
     calls: each costs about a microsecond whatever its size.
+
+    ``state`` (a :class:`simrig.tissue_models.TissueState`, advanced by the caller with
+    ``begin_step``) adds a real back's disturbances: breathing lifts the skin, the modulus
+    varies along the spine, the tissue relaxes (its memory is updated here, so call once per
+    physics step) and friction sticks and slips.  Without it the result is the pure function of
+    the instant it always was.
     """
+    if state is not None and state.realism.any_enabled:
+        return _realistic_contact(surface, patient_from_probe, linear_velocity_patient_mps,
+                                  angular_velocity_patient_rad_s, config, face_probe_m, state)
     face = face_samples_probe_m(config) if face_probe_m is None else face_probe_m
     n = face.shape[0]
     area_m2 = config.face_width_m * config.face_length_m / n
@@ -389,4 +402,100 @@ def tissue_contact(
         normal_force_n=normal_n,
         max_penetration_m=float(penetration.max()),
         contact_fraction=float(np.count_nonzero(contact)) / n,
+    )
+
+
+def _realistic_contact(
+    surface: TissueSurface,
+    patient_from_probe: Pose,
+    linear_velocity_patient_mps: FloatArray,
+    angular_velocity_patient_rad_s: FloatArray,
+    config: ContactConfig,
+    face_probe_m: FloatArray | None,
+    state: TissueState,
+) -> ContactResult:
+    """:func:`tissue_contact` with a real back's state: the same layer law and energy gradient,
+    plus the breathing lift, the modulus profile (and its gradient in the energy), the
+    viscoelastic memory and stick-slip friction (see :mod:`simrig.tissue_models`)."""
+    face = face_samples_probe_m(config) if face_probe_m is None else face_probe_m
+    n = face.shape[0]
+    area_m2 = config.face_width_m * config.face_length_m / n
+    points = patient_from_probe.apply(face)
+    x, y, z = points.T
+    d = config.gradient_step_m
+    lift_m, lift_rate_mps = state.surface_lift()
+    skin, thick = _skin_and_thickness(surface, x + d * _GRADIENT_OFFSETS_X, y + d * _GRADIENT_OFFSETS_Y)
+    penetration = skin[0] + lift_m - z
+    contact = penetration > 0.0
+    if not contact.any():
+        state.release()  # the tissue memory stays: cells account for their unloading when next touched
+        return NO_CONTACT
+    thick = np.maximum(thick, config.min_thickness_m)
+    h = thick[0]
+    strain = penetration / h
+    modulus, gamma = config.youngs_modulus_pa, config.stiffening
+    s = np.maximum(strain, 0.0)
+    gamma_s = gamma * s
+    growth = np.expm1(gamma_s)
+    pressure = modulus * growth / gamma
+    energy_per_strain = modulus * (growth - gamma_s) / (gamma * gamma)
+    skin_grad = (skin[1::2] - skin[2::2]) / (2 * d)
+    thick_grad = (thick[1::2] - thick[2::2]) / (2 * d)
+    thickness_term = energy_per_strain - s * pressure
+    if state.stiffness_enabled:
+        m5 = state.modulus_factor(y + d * _GRADIENT_OFFSETS_Y)  # (5, n); the profile is along y only
+        m = m5[0]
+        m_grad_y = (m5[3] - m5[4]) / (2 * d)
+        pressure = m * pressure
+        thickness_term = m * thickness_term
+        stiffness_scale = m
+        energy_grad_y = float(m_grad_y @ (h * energy_per_strain))
+    else:
+        stiffness_scale = None
+        energy_grad_y = 0.0
+    tangential_x, tangential_y = (-area_m2 * (skin_grad @ pressure + thick_grad @ thickness_term)).tolist()
+    tangential_y -= area_m2 * energy_grad_y
+    if state.viscoelastic_enabled:
+        memory_pa = state.viscous_pressure_pa(x, y, np.where(contact, pressure, 0.0))
+        memory_pa = np.where(contact, memory_pa, 0.0)
+        mx, my = (-area_m2 * (skin_grad @ memory_pa)).tolist()
+        tangential_x += mx
+        tangential_y += my
+    else:
+        memory_pa = np.zeros(n)
+
+    wx, wy, wz = angular_velocity_patient_rad_s.tolist()
+    rel = points - patient_from_probe.position_m
+    point_vel = rel @ np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]]) + linear_velocity_patient_mps
+    penetration_rate = (skin_grad * point_vel[:, :2].T).sum(axis=0) - point_vel[:, 2] + lift_rate_mps
+    stiffness_pa = modulus * np.exp(gamma_s)
+    if stiffness_scale is not None:
+        stiffness_pa = stiffness_pa * stiffness_scale
+    viscous_pa = (config.viscous_time_s * stiffness_pa) * penetration_rate / h
+    normal_each = np.where(contact, np.maximum(area_m2 * (pressure + memory_pa + viscous_pa), 0.0), 0.0)
+    normal_n = float(normal_each.sum())
+    if normal_n <= 0.0:
+        state.release()
+        return NO_CONTACT
+
+    slide_x, slide_y = float(linear_velocity_patient_mps[0]), float(linear_velocity_patient_mps[1])
+    sticking = False
+    if state.friction_enabled:
+        centre_y_m = float(patient_from_probe.position_m[1])
+        friction_x, friction_y = state.friction_force_n(slide_x, slide_y, normal_n, centre_y_m)
+        sticking = state.skin is not None and state.skin.sticking
+    else:
+        speed = math.hypot(slide_x, slide_y)
+        smoothing = math.hypot(speed, config.friction_smoothing_mps)
+        coulomb = -config.friction_coefficient * normal_n
+        friction_x, friction_y = coulomb * slide_x / smoothing, coulomb * slide_y / smoothing
+    force = np.array([tangential_x + friction_x, tangential_y + friction_y, normal_n], dtype=np.float64)
+    return ContactResult(
+        force_patient_n=force,
+        point_patient_m=(normal_each @ points) / normal_n,
+        normal_force_n=normal_n,
+        max_penetration_m=float(penetration.max()),
+        contact_fraction=float(np.count_nonzero(contact)) / n,
+        friction_patient_n=(friction_x, friction_y),
+        sticking=sticking,
     )

@@ -8,7 +8,7 @@ Commands are merged in stamp order with the ticks, so a run is a function of the
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -47,6 +47,15 @@ class RobotRig(Operator):
         max_speed_mps: float = Field(0.05, gt=0, le=0.25)
         stale_after_ms: float = Field(100.0, gt=0)
         retract_after_ms: float = Field(1000.0, ge=0)
+        force_sensor: Literal["ideal", "iiwa_torque", "ati_gamma", "ati_mini45"] = Field(
+            "ati_gamma", description="the seed's rig has a SCHUNK FTD-Gamma (ATI Gamma) at the flange; iiwa_torque: "
+                                     "the robot's joint-torque estimate instead (simrig.ft_sensor)")
+        tissue: Literal["ideal", "realistic"] = Field(
+            "realistic", description="realistic: stick-slip gel friction, viscoelastic tissue, stiffness varying "
+                                     "along the spine (simrig.tissue_models); ideal: the bare elastic layer")
+        breathing: bool = Field(False, description="respiratory motion of the back (the seed scans in breath-hold)")
+        breathing_hz: float = Field(0.25, gt=0, le=1)
+        breathing_amplitude_mm: float = Field(1.5, ge=0, le=10)
 
     inputs = {"command": ProbeCommand, "tick": Tick}
     outputs = {
@@ -59,7 +68,11 @@ class RobotRig(Operator):
     }
 
     def setup(self, ctx: Context) -> None:
+        from dataclasses import replace
+
+        from simrig.ft_sensor import ForceSensorSpec
         from simrig.robot import RigConfig, RobotSim  # pybullet prints on import: only where it runs
+        from simrig.tissue_models import Breathing, TissueRealism
 
         cfg = ctx.config
         self.patient = cfg.subject.build(ctx.seed)
@@ -69,8 +82,13 @@ class RobotRig(Operator):
             stale_after_ns=round(cfg.stale_after_ms * 1e6),
             retract_after_ns=round(cfg.retract_after_ms * 1e6),
         )
-        self.sim = RobotSim(RigConfig(physics_hz=cfg.physics_hz, safety=safety),
-                            GriddedTissue.from_surface(self.patient))
+        tissue = TissueRealism() if cfg.tissue == "realistic" else TissueRealism.off()
+        tissue = replace(tissue, breathing=Breathing(cfg.breathing, cfg.breathing_hz, cfg.breathing_amplitude_mm / 1e3))
+        # One draw from the operator's generator seeds the sensor noise and the tissue fields.
+        noise_seed = int(ctx.rng.integers(0, 2**63))
+        rig = RigConfig(physics_hz=cfg.physics_hz, safety=safety, force_sensor=ForceSensorSpec.named(cfg.force_sensor),
+                        tissue=tissue, noise_seed=noise_seed)
+        self.sim = RobotSim(rig, GriddedTissue.from_surface(self.patient))
         self._published_truth = False
         self._mode = ""
 
@@ -93,7 +111,8 @@ class RobotRig(Operator):
             header=header(stamp_ns, "iiwa_base"), name=JOINT_NAMES,
             position=joints.positions_rad, velocity=joints.velocities_rad_s, effort=joints.torques_nm,
         )
-        yield "probe_pose", pose_msg(self.sim.patient_from_probe(), stamp_ns=stamp_ns)
+        # Relative to the (breathing) anatomy, the frame the emulator renders the patient in.
+        yield "probe_pose", pose_msg(self.sim.anatomy_from_probe(), stamp_ns=stamp_ns)
         wrench = self.sim.probe_wrench()
         f, t = wrench.force_n, wrench.torque_nm
         yield "wrench", WrenchStamped(

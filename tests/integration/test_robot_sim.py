@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import gaussian_filter1d
 
 from simrig.controller import ControllerConfig, quat_to_matrix
+from simrig.ft_sensor import ForceSensorSpec
 from simrig.robot import RigConfig, RobotSim, command_at
 from simrig.safety import SafetyConfig, SafetyMode
 from simrig.sweep import SEED_SPEEDS_MPS, SweepConfig, sweep_command, sweep_duration_ns
@@ -458,3 +459,71 @@ def test_patient_force_rms_at_40mm_s(lean_patient: tuple[Any, GriddedTissue]) ->
     rms = force_rms(trace, 10.0)
     print(f"\npatient BMI 21, 40 mm/s, L5-L1: force RMS {rms:.3f} N")
     assert rms <= FORCE_RMS_SLIDING_N
+
+
+# --------------------------------------------------------------------------- a real back, a real sensor
+
+
+def _hold_trace(config: RigConfig, force_n: float, steps: int = 1500) -> tuple[FloatArray, FloatArray]:
+    """Sensed and true push on flat tissue; the last second (after the ramp) of each."""
+    with RobotSim(config, FlatTissue(0.02)) as sim:
+        sensed, true = [], []
+        for _ in range(steps):
+            t = sim.sim_time_ns
+            sim.submit_command(command_at(t, (0, 0, 0), min(force_n, force_n * t / 0.3e9)))
+            sim.step(1)
+            sensed.append(sim.probe_wrench().force_n[2])
+            true.append(sim.contact().normal_force_n)
+    return np.array(sensed[500:]), np.array(true[500:])
+
+
+def _high_passed_std(signal: FloatArray) -> float:
+    return float(np.std(np.diff(signal)) / np.sqrt(2.0))  # first differences: the white part, drifts gone
+
+
+def test_sensor_noise_floor_does_not_scale_with_the_contact_force() -> None:
+    """The issue's complaint: the only noise was the loop's ripple, which scaled with the force.
+    With the iiwa's torque estimate the floor is the sensor's: pressing harder raises the SNR."""
+    floors = {}
+    for force in (2.0, 15.0):
+        sensed, true = _hold_trace(RigConfig(force_sensor=ForceSensorSpec.iiwa_torque(), noise_seed=4), force)
+        floors[force] = _high_passed_std(sensed)
+        print(f"\niiwa estimate at {force:.0f} N: sensed high-pass std {floors[force]:.3f} N, "
+              f"mean true force {true.mean():.2f} N")
+    expected = ForceSensorSpec.iiwa_torque().noise_std[2]
+    assert floors[2.0] == pytest.approx(expected, rel=0.3)
+    assert floors[15.0] == pytest.approx(floors[2.0], rel=0.2)
+
+
+def test_realistic_sweep_sticks_and_slips_and_still_holds_its_force() -> None:
+    cfg = SweepConfig(speed_mps=0.020, length_m=0.04, force_n=10.0)
+    with RobotSim(RigConfig.realistic(noise_seed=2), SPINE) as sim:
+        trace = drive_sweep(sim, cfg, SPINE)
+        state = sim.tissue_state
+        assert state is not None and state.skin is not None
+        slips = state.skin.slip_events
+        mode = sim.safety_mode
+    rms_true = float(np.sqrt(np.mean((trace.true_normal_n[trace.moving] - 10.0) ** 2)))
+    rms_sensed = force_rms(trace, 10.0)
+    moving_s = float(trace.t_s[trace.moving][-1] - trace.t_s[trace.moving][0])
+    print(f"\nrealistic 20 mm/s sweep at 10 N: {slips} slips in {moving_s:.1f} s, Fz RMS sensed {rms_sensed:.3f} N, "
+          f"true {rms_true:.3f} N")
+    assert mode is SafetyMode.TRACK
+    assert slips >= 3  # the skin breaks loose again and again, not once
+    assert rms_true < 1.0 and rms_sensed < 1.0
+
+
+def test_realistic_rig_is_deterministic_per_noise_seed() -> None:
+    def run(seed: int) -> bytes:
+        cfg = SweepConfig(speed_mps=0.04, length_m=0.02, force_n=10.0)
+        with RobotSim(RigConfig.realistic("iiwa_torque", noise_seed=seed, breathing=True), SPINE) as sim:
+            rows = []
+            for _ in range(900):
+                sim.submit_command(sweep_command(sim.sim_time_ns, 0, cfg, SPINE))
+                sim.step(1)
+                rows.append(np.concatenate([sim.probe_wrench().force_n, sim.joint_state().positions_rad]))
+        return np.array(rows).tobytes()
+
+    first = run(1)
+    assert first == run(1)
+    assert first != run(2)
