@@ -2,17 +2,21 @@
 
 Why each part, with its source and range:
 
-* Axial: a Gaussian pulse from the two-way -6 dB bandwidth (60 % at 10 MHz: FWHM 0.11 mm),
-  widened by the envelope detector's anti-alias filter before the RF is decimated to the
-  display grid (sigma ``display_filter_samples``, 0.5-0.8 of a display sample: a scanner
-  filters to the display Nyquist) and by the sample bin.  Together about 0.24 mm FWHM at
-  10 MHz and 70 mm / 512 samples, the 0.2-0.4 mm axial resolution of clinical 10 MHz linear
-  arrays (Szabo, *Diagnostic Ultrasound Imaging*, 2nd ed., 2014, ch. 7-8).
+* Axial: a Gaussian pulse from the two-way -6 dB bandwidth, widened by the envelope
+  detector's anti-alias filter before the RF is decimated to the display grid (sigma
+  ``display_filter_samples``, 0.5-1 display sample: a scanner filters to the display Nyquist)
+  and by the sample bin.  The seed's L8-3 is a 3-8 MHz array run at 10 MHz, above its band,
+  where the two-way bandwidth narrows to about 35 % (3.5 MHz; 60-80 % inside the band).
+  Together about 0.33 mm FWHM, within the 0.2-0.5 mm axial resolution of clinical linear
+  arrays at 5-10 MHz (Szabo, *Diagnostic Ultrasound Imaging*, 2nd ed., 2014, ch. 7-8).
 * Lateral: Gaussian-beam transmit focus and dynamic receive focus (see
   :func:`lateral_beam_sigma_m`), widened by ``apodization_widening`` (1.3-1.7 for Hann to
-  Hamming receive apodization, Szabo ch. 7): 0.5 mm FWHM at the focus, 1-1.5 mm at 60 mm.
-* Side lobes and clutter: a pedestal ``side_lobe_width`` main-lobe widths wide carrying
-  ``side_lobe_energy_db`` of the beam's energy (the integrated side-lobe ratio).  Apodized
+  Hamming receive apodization, Szabo ch. 7), receive at F/2: 0.6 mm FWHM at the focus, about
+  1.5 mm at 60 mm.
+* Side lobes and clutter: a Gaussian pedestal of sigma ``side_lobe_sigma_m`` (3 mm: the
+  clutter haze spans several millimetres, most of it reverberation in the body wall, so it
+  does not narrow at the focus) carrying ``side_lobe_energy_db`` of the beam's energy (the
+  integrated side-lobe ratio).  Apodized
   arrays have -40 to -60 dB peak side lobes in water, but in vivo the clutter from
   aberration and reverberation in the body wall puts -20 to -30 dB of the energy off axis
   (Pinton, Trahey and Dahl, IEEE TUFFC 58(6), 2011).  This is what fills shadows with a
@@ -21,7 +25,9 @@ Why each part, with its source and range:
   (L8-3-like: 4 mm, 20 mm; slice 0.5-1 mm at the focus, 2-3 mm at 60 mm), see
   :func:`elevation_sigma_m`; the partial-volume mixing is in :mod:`simrig.us.elevation`.
 
-Speckle grain follows from all this: the intensity autocorrelation of fully developed speckle
+The defaults were checked against real frames (``benchmarks/bench_us_realism.py``): speckle
+autocorrelation FWHM 0.33 mm axial and 0.7 mm lateral, where PLUS's linear-array frames give
+0.37-0.40 and 0.7-1.2 mm.  Speckle grain follows from all this: the intensity autocorrelation of fully developed speckle
 has the width of the PSF (about 1.2x the amplitude PSF's FWHM for a Gaussian), so axial and
 lateral correlation lengths come from the pulse and the beam, not from the pixel.
 """
@@ -96,8 +102,8 @@ def _psf(probe: ProbeGeometry) -> tuple[Float32Array, Float32Array, ComplexArray
     depth = np.arange(probe.n_samples, dtype=np.float64) * du
     line_spacing = probe.line_pitch_m * math.cos(math.radians(probe.steer_deg)) * (1.0 + depth / probe.apex_distance_m)
     sig_l = lateral_beam_sigma_m(depth, probe) / line_spacing
-    ratio = 10.0 ** (probe.side_lobe_energy_db / 10.0) if probe.side_lobe_width > 1.0 else 0.0
-    sig_s = np.minimum(sig_l * probe.side_lobe_width, probe.n_lines / 6.0)
+    ratio = 10.0 ** (probe.side_lobe_energy_db / 10.0) if probe.side_lobe_sigma_m > 0.0 else 0.0
+    sig_s = np.minimum(np.maximum(probe.side_lobe_sigma_m / line_spacing, 2.0 * sig_l), probe.n_lines / 6.0)
     kl = max(1, math.ceil(3.5 * float(sig_s.max() if ratio > 0.0 else sig_l.max())))
     k = np.arange(-kl, kl + 1)
     lateral = np.exp(-0.5 * (k[None, :] / sig_l[:, None]) ** 2)

@@ -129,7 +129,14 @@ def side_slice_rows(
 
     has_bone = (first_bone >= 0) & np.isfinite(raw_support_m)
     t0 = physical(np.where(has_bone, raw_support_m, 0.0))
-    ratio = np.where(has_bone & (t0 > 0.0), first_bone * du / np.maximum(t0, 1e-12), _SOFT_DISPLAY_RATIO)
+    ratio = np.where(has_bone & (t0 > 0.0), first_bone * du / np.maximum(t0, 1e-12), np.nan)
+    known = np.flatnonzero(np.isfinite(ratio))
+    # Lines without bone in the centre slice take the echo time of the nearest line with bone
+    # (the same tissue above, usually), else that of soft tissue.
+    if known.size:
+        ratio = ratio[nearest_bone_line(np.where(np.isfinite(ratio), 0, -1).astype(np.intp))]
+    else:
+        ratio = np.full(ratio.size, _SOFT_DISPLAY_RATIO)
     rows = np.full((2, first_bone.size), n, dtype=np.intp)
     for j in range(2):
         s = side_depth_m[j]
@@ -199,12 +206,23 @@ def mix_side_slices(
         if hit.size:
             rr = rj[hit]
             above_label = lab[hit, np.clip(np.minimum(rr, r0[lines][hit]) - 1, 0, n - 1)]
-            # Incidence weight of the line's own bone surface; a line whose centre slice meets no
-            # bone takes half (the side slice sees the bone's flank more than its top).
-            w_inc = np.where(first_bone[lines][hit] >= 0, weights[lines][hit], 0.5)
+            # Incidence weight of the line's own bone surface, or of the nearest line whose centre
+            # slice meets bone (the same surface, seen from the side slice).
+            w_inc = weights[nearest_bone_line(first_bone)[lines][hit]]
             spike[hit, rr] = rho_to_bone[above_label] * loss_cont[hit, rr] * w_inc
         part += spike
         new_echo += SIDE_WEIGHT * np.where(same[:, None], echo[lines], part)
         new_spec += SIDE_WEIGHT * np.where(same[:, None], spec[lines], spike)
     echo[lines] = new_echo
     spec[lines] = new_spec
+
+
+def nearest_bone_line(first_bone: NDArray[np.intp]) -> NDArray[np.intp]:
+    """For each line, the nearest line (itself if it qualifies) whose centre slice meets bone."""
+    idx = np.arange(first_bone.size)
+    known = np.flatnonzero(first_bone >= 0)
+    if known.size == 0:
+        return idx
+    after = known[np.clip(np.searchsorted(known, idx), 0, known.size - 1)]
+    before = known[np.clip(np.searchsorted(known, idx) - 1, 0, known.size - 1)]
+    return np.where(np.abs(before - idx) < np.abs(after - idx), before, after)
