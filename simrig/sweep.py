@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,6 +61,52 @@ class SweepConfig:
     def for_subject(bmi: float, speed_mps: float = 0.020, length_m: float = 0.20) -> SweepConfig:
         """The seed's protocol for one subject: force from BMI, one of the seed speeds."""
         return SweepConfig(speed_mps=speed_mps, length_m=length_m, force_n=default_force_n(bmi))
+
+    @staticmethod
+    def for_patient(patient: SubjectSpine, speed_mps: float = 0.020, *, start_offset_m: float | None = None,
+                    lateral_offset_m: float = 0.0, **kwargs: object) -> SweepConfig:
+        """The seed's protocol fitted to a subject: start within 15 mm of S1 (the subject's own
+        draw unless ``start_offset_m`` is given), run until past L1 and the gap above it
+        (:func:`subject_sweep_span_m`), force from BMI."""
+        offset = patient.draw.sweep_start_offset_m if start_offset_m is None else start_offset_m
+        tips = tuple(v.spinous_y_m for v in patient.vertebrae)
+        start, length = subject_sweep_span_m(offset, tips, patient.spacings_m)
+        return SweepConfig(speed_mps=speed_mps, length_m=length, force_n=default_force_n(patient.params.bmi),
+                           start_patient_xy_m=(lateral_offset_m, start), **kwargs)  # type: ignore[arg-type]
+
+
+class SubjectSpine(Protocol):
+    """What a subject-fitted sweep needs of a patient (``simrig.patient.Patient`` is one)."""
+
+    @property
+    def draw(self) -> Any: ...
+
+    @property
+    def vertebrae(self) -> Any: ...
+
+    @property
+    def spacings_m(self) -> tuple[float, ...]: ...
+
+    @property
+    def params(self) -> Any: ...
+
+
+#: The sweep ends this far above the middle of the T12-L1 gap: L1 and the gap above it are seen
+#: whole even by a transverse probe whose elevation slice is a few mm thick.
+SWEEP_END_MARGIN_M = 0.010
+
+
+def subject_sweep_span_m(start_offset_m: float, tip_y_m: tuple[float, ...] | list[float],
+                         spacings_m: tuple[float, ...] | list[float]) -> tuple[float, float]:
+    """Start (y along the spine, m) and length of a sweep from S1 (+ offset) past L1.
+
+    ``tip_y_m``: spinous tips S1, L5, ..., L1, T12; ``spacings_m``: tip to tip, S1-L5 ... L1-T12.
+    The end is the middle of the T12-L1 gap plus :data:`SWEEP_END_MARGIN_M`, so the length
+    follows the subject's spine and L1 is always inside.
+    """
+    start = float(start_offset_m)
+    end = float(tip_y_m[5]) + 0.5 * float(spacings_m[5]) + SWEEP_END_MARGIN_M
+    return start, end - start
 
 
 @dataclass(frozen=True, eq=False)

@@ -65,7 +65,8 @@ def test_subcutaneous_tissue_grows_with_bmi() -> None:
         fats.append(p.fat_thickness_m)
     assert all(np.diff(depths) > 0.004), depths
     assert all(np.diff(fats) > 0.004), fats
-    assert 0.006 < depths[0] < 0.015 and 0.030 < depths[-1] < 0.045
+    # Tip depth: skin + fat + supraspinous ligament, about 1-2 cm when lean, 2.5-5 cm when obese.
+    assert 0.006 < depths[0] < 0.020 and 0.020 < depths[-1] < 0.050
 
 
 def test_spinous_processes_show_on_the_skin_of_thin_subjects_only() -> None:
@@ -74,8 +75,11 @@ def test_spinous_processes_show_on_the_skin_of_thin_subjects_only() -> None:
         gap = next(g for g in p.ground_truth()["gaps"] if g["name"] == "L3-L4")
         return float(p.skin_z_m(v.spinous_x_m, v.spinous_y_m) - p.skin_z_m(v.spinous_x_m, gap["y_m"]))
 
-    assert relief(Patient.from_seed(2, bmi=18.0)) > 0.0015
-    assert abs(relief(Patient.from_seed(2, bmi=32.0))) < 0.0005
+    thin, heavy = Patient.from_seed(2, bmi=18.0), Patient.from_seed(2, bmi=38.0)
+    assert thin.fat_thickness_m < 0.008 and heavy.fat_thickness_m > 0.020
+    # Same seed, so the same lordotic skin curve: the difference is the bump.
+    assert relief(thin) - relief(heavy) > 0.0015
+    assert heavy.bump_height_m == 0.0
 
 
 def test_ground_truth_is_json_and_matches_the_bone_geometry() -> None:
@@ -122,7 +126,14 @@ def test_tissue_layers_and_labels() -> None:
         ]
     )
     expected = [TissueId.AIR, TissueId.SKIN, TissueId.FAT, TissueId.MUSCLE, TissueId.BONE, TissueId.LIGAMENT]
-    assert p.tissue_labels(points).tolist() == [int(e) for e in expected]
+    labels = p.tissue_labels(points).tolist()
+    paraspinal = {int(TissueId.MULTIFIDUS), int(TissueId.ERECTOR_SPINAE)}
+    assert labels[3] in paraspinal  # the muscle 3 cm off the midline is a paraspinal compartment
+    labels[3] = int(TissueId.MUSCLE)
+    fat_or_septum = {int(TissueId.FAT), int(TissueId.FAT_SEPTUM)}
+    assert labels[2] in fat_or_septum
+    labels[2] = int(TissueId.FAT)
+    assert labels == [int(e) for e in expected]
 
 
 def test_vectorised_functions_take_scalars_and_arrays() -> None:

@@ -1,0 +1,263 @@
+"""Who the simulated subjects are: independent draws of each trait within published ranges.
+
+Every subject is a pure function of an integer seed.  The seed is split into independent
+streams (``numpy.random.SeedSequence.spawn``): the three knobs of :class:`SubjectParams`, the
+residual traits (sex, fat given BMI, vertebra size given height, skin, acoustics), the bone
+shapes (``simrig.anatomy.vertebra``) and the scan's start.  Overriding a knob therefore leaves
+every other draw as it was, and adding a draw to one stream moves nothing in the others.
+
+Traits and sources (ranges are the truncation limits):
+
+=====================  ==========================================  ==============================
+trait                  model                                        source
+=====================  ==========================================  ==============================
+sex                    female with probability 0.5
+height                 normal, male 1.77 +- 0.07 m, female          NCD-RisC, eLife 5 (2016):
+                       1.64 +- 0.065 m; 1.50-2.00 m                 European adults born 1970-90
+BMI                    log-normal, median 25.5, sigma 0.17;         WHO Europe / NHANES 2017-18
+                       17-40 (about 17 % above 30, 2 % above 35)    adult distributions
+lordosis (prone)       normal 38 +- 9 deg, 15-65 deg                standing L1-S1 50 +- 10
+                                                                    (Roussouly et al. 2005),
+                                                                    flatter prone
+fat over L3-L4         mean 5 + 1.1 (BMI - 18) mm (x 1.2 female)    skin-to-epidural depth
+                       x log-normal residual sigma 0.25; 2-45 mm    17.8 + 0.98 BMI mm (Ravi et
+                                                                    al. 2011), 3.7-4.4 cm normal,
+                                                                    5.2-5.9 cm obese (Lee & Kim
+                                                                    2004); supraspinous-to-
+                                                                    epidural depth independent
+                                                                    of BMI (Bahk et al. 1998)
+vertebra size          height / 1.72 m x log-normal sigma 0.045     lumbar length vs stature
+                       (spacing then correlates ~0.75 with height)  r 0.6-0.8 (e.g. Tibbetts 1981)
+skin (dermis) at L3    1.5-2.5 mm uniform                           Laurent et al. 2007 (back)
+supraspinous lig.      1.5-3.0 mm uniform                           Karmakar & Chin 2017
+tissue acoustics       see ``simrig.anatomy.tissues``               Duck 1990, Culjat et al. 2010
+scan start             uniform within 15 mm of the S1 tubercle
+=====================  ==========================================  ==============================
+
+``python -m simrig.anatomy.population --n 200 --out docs/population.md`` writes the table of a
+drawn population (what ``docs/population.md`` holds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from simrig.anatomy.tissues import ACOUSTIC_RANGES, SubjectAcoustics
+
+HEIGHT_LIMITS_M = (1.50, 2.00)
+BMI_LIMITS = (17.0, 40.0)
+LORDOSIS_LIMITS_DEG = (15.0, 65.0)
+FAT_LIMITS_M = (0.002, 0.045)
+FAT_RESIDUAL_SIGMA = 0.25
+SIZE_RESIDUAL_SIGMA = 0.045
+REFERENCE_HEIGHT_M = 1.72
+SWEEP_START_SPREAD_M = 0.015
+_FEMALE_FAT_FACTOR = 1.2
+
+
+@dataclass(frozen=True)
+class SubjectParams:
+    """The three knobs of a subject (the rest of it is drawn from its seed)."""
+
+    height_m: float
+    bmi: float
+    lordosis_deg: float
+
+    def __post_init__(self) -> None:
+        if not 1.2 <= self.height_m <= 2.3:
+            raise ValueError(f"height_m {self.height_m} outside 1.2..2.3 m")
+        if not 14.0 <= self.bmi <= 50.0:
+            raise ValueError(f"bmi {self.bmi} outside 14..50")
+        if not 0.0 <= self.lordosis_deg <= 80.0:
+            raise ValueError(f"lordosis_deg {self.lordosis_deg} outside 0..80 degrees")
+
+
+def fat_thickness_m(bmi: float, *, female: bool = False, residual_z: float = 0.0) -> float:
+    """Subcutaneous fat over the lumbar spine (skin to thoracolumbar fascia) at a BMI.
+
+    With ``residual_z = 0`` the population median: about 8 mm at BMI 21 and 27 mm at BMI 38 for
+    a man; the residual (a standard normal score) spreads subjects of one BMI log-normally, as
+    the 4-7 mm residual spread of skin-to-epidural depth at a given BMI does (Cha et al. 2011).
+    """
+    median = 0.005 + 0.0011 * (bmi - 18.0)
+    if female:
+        median *= _FEMALE_FAT_FACTOR
+    value = max(median, 0.002) * math.exp(FAT_RESIDUAL_SIGMA * residual_z)
+    return float(min(max(value, FAT_LIMITS_M[0]), FAT_LIMITS_M[1]))
+
+
+def bump_height_m(fat_m: float) -> float:
+    """How far the spinous processes lift the skin: 3 mm under 8 mm of fat, none under 20 mm."""
+    return 0.003 * min(max((0.020 - fat_m) / 0.012, 0.0), 1.0)
+
+
+@dataclass(frozen=True)
+class SubjectDraw:
+    """Everything random about one subject except the bone shapes (``geometry_seed``)."""
+
+    seed: int
+    params: SubjectParams
+    female: bool
+    fat_residual_z: float
+    size_residual_z: float
+    skin_thickness_m: float
+    supraspinous_m: float
+    acoustics: SubjectAcoustics
+    speckle_seed: int
+    geometry_seed: int
+    sweep_start_offset_m: float
+
+    @property
+    def fat_thickness_m(self) -> float:
+        return fat_thickness_m(self.params.bmi, female=self.female, residual_z=self.fat_residual_z)
+
+    @property
+    def size_factor(self) -> float:
+        """Linear size of the vertebrae relative to the reference (1.72 m) skeleton."""
+        return self.params.height_m / REFERENCE_HEIGHT_M * math.exp(SIZE_RESIDUAL_SIGMA * self.size_residual_z)
+
+
+def _truncated_normal(rng: np.random.Generator, mean: float, sd: float, lo: float, hi: float) -> float:
+    """A normal draw redrawn until inside [lo, hi] (no pile-up at the limits, unlike a clip)."""
+    for _ in range(1000):
+        value = float(rng.normal(mean, sd))
+        if lo <= value <= hi:
+            return value
+    return float(np.clip(mean, lo, hi))
+
+
+def draw_subject(
+    seed: int,
+    *,
+    height_m: float | None = None,
+    bmi: float | None = None,
+    lordosis_deg: float | None = None,
+) -> SubjectDraw:
+    """The subject of ``seed``; a knob given overrides the drawn one and changes nothing else."""
+    knobs, traits, geometry, scan = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
+    female = bool(knobs.random() < 0.5)
+    h_mean, h_sd = (1.64, 0.065) if female else (1.77, 0.07)
+    drawn_height = _truncated_normal(knobs, h_mean, h_sd, *HEIGHT_LIMITS_M)
+    drawn_bmi = math.exp(_truncated_normal(knobs, math.log(25.5), 0.17, *(math.log(b) for b in BMI_LIMITS)))
+    drawn_lordosis = _truncated_normal(knobs, 38.0, 9.0, *LORDOSIS_LIMITS_DEG)
+    params = SubjectParams(
+        drawn_height if height_m is None else float(height_m),
+        drawn_bmi if bmi is None else float(bmi),
+        drawn_lordosis if lordosis_deg is None else float(lordosis_deg),
+    )
+    fat_z = _truncated_normal(traits, 0.0, 1.0, -3.0, 3.0)
+    size_z = _truncated_normal(traits, 0.0, 1.0, -3.0, 3.0)
+    skin = float(traits.uniform(0.0015, 0.0025))
+    supraspinous = float(traits.uniform(0.0015, 0.0030))
+    acoustics = SubjectAcoustics.draw(traits)
+    speckle_seed = int(traits.integers(0, 2**62))
+    return SubjectDraw(
+        seed=int(seed),
+        params=params,
+        female=female,
+        fat_residual_z=fat_z,
+        size_residual_z=size_z,
+        skin_thickness_m=skin,
+        supraspinous_m=supraspinous,
+        acoustics=acoustics,
+        speckle_seed=speckle_seed,
+        geometry_seed=int(geometry.integers(0, 2**62)),
+        sweep_start_offset_m=float(scan.uniform(-SWEEP_START_SPREAD_M, SWEEP_START_SPREAD_M)),
+    )
+
+
+# --------------------------------------------------------------------------- the population table
+
+
+def population_rows(n: int, first_seed: int = 0) -> dict[str, np.ndarray]:
+    """Per-subject figures of seeds ``first_seed .. first_seed + n - 1`` (no image rendering)."""
+    from simrig.anatomy.vertebra import draw_spine  # the bone draws, without building the label tables
+    from simrig.sweep import subject_sweep_span_m
+
+    cols: dict[str, list[float]] = {k: [] for k in (
+        "height_m", "bmi", "female", "lordosis_deg", "fat_mm", "skin_mm", "l3_tip_depth_mm",
+        "spacing_mm", "l1_y_mm", "sweep_start_mm", "sweep_length_mm", "l3_canal_width_mm",
+        "l3_spinous_length_mm", "l4_l5_disc_mm", *ACOUSTIC_RANGES)}
+    for seed in range(first_seed, first_seed + n):
+        d = draw_subject(seed)
+        spine = draw_spine(d)
+        start, length = subject_sweep_span_m(d.sweep_start_offset_m, spine.tip_y_m, spine.spacings_m)
+        l3 = spine.shapes[3]
+        row = {
+            "height_m": d.params.height_m, "bmi": d.params.bmi, "female": float(d.female),
+            "lordosis_deg": d.params.lordosis_deg, "fat_mm": 1e3 * d.fat_thickness_m,
+            "skin_mm": 1e3 * d.skin_thickness_m,
+            "l3_tip_depth_mm": 1e3 * (d.skin_thickness_m + d.fat_thickness_m + d.supraspinous_m),
+            "spacing_mm": 1e3 * float(np.mean(spine.spacings_m[1:5])), "l1_y_mm": 1e3 * spine.tip_y_m[5],
+            "sweep_start_mm": 1e3 * start, "sweep_length_mm": 1e3 * length,
+            "l3_canal_width_mm": l3.canal_width_mm * spine.scales[3],
+            "l3_spinous_length_mm": l3.spinous_length_mm * spine.scales[3],
+            "l4_l5_disc_mm": 1e3 * spine.disc_heights_m[2],
+        }
+        row.update({k: getattr(d.acoustics, k) for k in ACOUSTIC_RANGES})
+        for k, v in row.items():
+            cols[k].append(float(v))
+    return {k: np.array(v) for k, v in cols.items()}
+
+
+def population_markdown(n: int, first_seed: int = 0) -> str:
+    rows = population_rows(n, first_seed)
+    lines = [
+        "# The simulated population",
+        "",
+        f"Seeds {first_seed}..{first_seed + n - 1}, drawn by `simrig.anatomy.population.draw_subject` "
+        "(regenerate: `python -m simrig.anatomy.population "
+        f"--n {n} --out docs/population.md`). Models and sources: the docstrings of "
+        "`simrig/anatomy/population.py`, `simrig/anatomy/vertebra.py` and `simrig/anatomy/tissues.py`.",
+        "",
+        "| trait | mean | SD | min | 5 % | 95 % | max |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for k, v in rows.items():
+        q5, q95 = np.percentile(v, [5, 95])
+        lines.append(f"| {k} | {v.mean():.3f} | {v.std():.3f} | {v.min():.3f} | {q5:.3f} | {q95:.3f} | {v.max():.3f} |")
+    corr = np.corrcoef
+    lines += [
+        "",
+        "| relation | value |",
+        "|---|---:|",
+        f"| correlation fat vs BMI | {corr(rows['fat_mm'], rows['bmi'])[0, 1]:.3f} |",
+        f"| correlation L3 tip depth vs BMI | {corr(rows['l3_tip_depth_mm'], rows['bmi'])[0, 1]:.3f} |",
+        f"| correlation mean spacing vs height | {corr(rows['spacing_mm'], rows['height_m'])[0, 1]:.3f} |",
+        f"| subjects with BMI > 30 | {np.mean(rows['bmi'] > 30):.3f} |",
+        f"| subjects with BMI > 35 | {np.mean(rows['bmi'] > 35):.3f} |",
+        f"| subjects with L1 beyond the sweep end | "
+        f"{np.mean(rows['l1_y_mm'] > rows['sweep_start_mm'] + rows['sweep_length_mm']):.3f} |",
+        "",
+        "Sources (details in the docstrings): NCD-RisC 2016 (height); WHO Europe / NHANES (BMI); "
+        "Roussouly et al. 2005 (lordosis); Ravi et al. 2011, Lee & Kim 2004, Bahk et al. 1998, "
+        "Cha et al. 2011 (depth of fat and epidural space vs BMI); Panjabi et al. 1992, Zhou et al. 2000 "
+        "(vertebra dimensions); Amonoo-Kuofi 1991 (disc heights); Duck 1990, Goss et al. 1978/1980, "
+        "Culjat et al. 2010 (acoustics).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Print (or write) the table of a drawn population.")
+    parser.add_argument("--n", type=int, default=200)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    text = population_markdown(args.n, args.first_seed)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        args.out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

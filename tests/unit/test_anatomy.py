@@ -1,0 +1,201 @@
+"""Anatomy and population: the interlaminar view, the paramedian saw-tooth, independent draws."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from simrig.anatomy.population import (
+    BMI_LIMITS,
+    SWEEP_START_SPREAD_M,
+    draw_subject,
+    fat_thickness_m,
+    population_markdown,
+)
+from simrig.anatomy.tissues import ACOUSTIC_RANGES
+from simrig.anatomy.vertebra import draw_spine
+from simrig.patient import LUMBAR_LEVELS, Patient, TissueId
+from simrig.sweep import SweepConfig, subject_sweep_span_m
+
+T = TissueId
+
+
+def midline_column(p: Patient, y_m: float, depth_m: float = 0.095, step_m: float = 1e-4) -> np.ndarray:
+    """Labels straight down from the skin at the midline (x of the spine there)."""
+    x = float(np.interp(y_m, [v.spinous_y_m for v in p.vertebrae], [v.spinous_x_m for v in p.vertebrae]))
+    z0 = float(p.skin_z_m(x, y_m))
+    zs = z0 - np.arange(0.0, depth_m, step_m)
+    return p.tissue_labels_xyz(np.full_like(zs, x), np.full_like(zs, y_m), zs)
+
+
+def inside_part(p: Patient, name: str, points_m: np.ndarray) -> bool:
+    """Whether any point lies inside a solid of that name (whatever overlaps it)."""
+    pts = np.asarray(points_m, dtype=np.float32).T.copy()
+    prims = [k for k, n in enumerate(p.solids.names) if n == name]
+    assert prims, name
+    return any(bool(p.solids.inside(k, pts).any()) for k in prims)
+
+
+def runs(labels: np.ndarray) -> list[int]:
+    """The sequence of distinct tissues met along a line (consecutive repeats collapsed)."""
+    keep = np.concatenate([[True], labels[1:] != labels[:-1]])
+    return [int(v) for v in labels[keep]]
+
+
+def test_two_seeds_give_different_fat_for_the_same_bmi() -> None:
+    fats = {round(Patient.from_seed(s, bmi=30.0).fat_thickness_m, 6) for s in range(4)}
+    assert len(fats) == 4
+    assert max(fats) - min(fats) > 0.003  # millimetres apart, not rounding
+    # Yet the population median follows BMI.
+    assert fat_thickness_m(36.0) > fat_thickness_m(30.0) > fat_thickness_m(22.0)
+
+
+def test_fat_follows_bmi_with_scatter_over_a_population() -> None:
+    draws = [draw_subject(s) for s in range(300)]
+    bmi = np.array([d.params.bmi for d in draws])
+    fat = np.array([d.fat_thickness_m for d in draws])
+    r = float(np.corrcoef(bmi, fat)[0, 1])
+    assert 0.5 < r < 0.93, r
+    assert BMI_LIMITS[0] <= bmi.min() and bmi.max() <= BMI_LIMITS[1]
+    assert (bmi > 35.0).any() and (bmi < 20.0).any()  # the ends of the range are populated
+    # Height and the knobs are independent draws: none is a function of another.
+    height = np.array([d.params.height_m for d in draws])
+    lordosis = np.array([d.params.lordosis_deg for d in draws])
+    assert abs(np.corrcoef(height, bmi)[0, 1]) < 0.2 and abs(np.corrcoef(lordosis, bmi)[0, 1]) < 0.2
+
+
+def test_spacing_follows_height_with_scatter() -> None:
+    draws = [draw_subject(s) for s in range(200)]
+    height = np.array([d.params.height_m for d in draws])
+    spacing = np.array([np.mean(draw_spine(d).spacings_m[1:5]) for d in draws])
+    r = float(np.corrcoef(height, spacing)[0, 1])
+    assert 0.5 < r < 0.95, r
+    assert spacing.min() > 0.030 and spacing.max() < 0.050
+
+
+def test_l1_is_inside_every_sweep_and_the_start_varies_around_s1() -> None:
+    starts = []
+    for seed in range(200):
+        d = draw_subject(seed)
+        spine = draw_spine(d)
+        start, length = subject_sweep_span_m(d.sweep_start_offset_m, spine.tip_y_m, spine.spacings_m)
+        l1, half_gap = spine.tip_y_m[5], 0.5 * spine.spacings_m[5]
+        assert start <= spine.tip_y_m[0] + SWEEP_START_SPREAD_M and start >= -SWEEP_START_SPREAD_M
+        assert start + length >= l1 + half_gap, seed  # L1 and the gap above it are swept
+        starts.append(start)
+    assert np.ptp(starts) > 0.02  # spread over most of the +-15 mm
+    # The planner's sweep for a built subject agrees with the light-weight draw.
+    p = Patient.from_seed(3)
+    cfg = SweepConfig.for_patient(p)
+    assert cfg.start_patient_xy_m[1] == pytest.approx(p.draw.sweep_start_offset_m)
+    assert cfg.start_patient_xy_m[1] + cfg.length_m > p.ground_truth()["spinous_y_m"]["L1"]
+
+
+@pytest.mark.parametrize(("seed", "bmi"), [(3, None), (8, 35.0), (21, 19.0)])
+def test_the_midline_at_a_gap_shows_the_interlaminar_view(seed: int, bmi: float | None) -> None:
+    p = Patient.from_seed(seed, bmi=bmi)
+    gap = next(g["y_m"] for g in p.ground_truth()["gaps"] if g["name"] == "L3-L4")
+    seq = runs(midline_column(p, gap))
+    # Skin, fat, ligament, then the flavum, the dural sac with its CSF, and the front of the
+    # canal: the disc or the posterior wall of a vertebral body.
+    order = [T.LIGAMENT, T.LIGAMENTUM_FLAVUM, T.DURA, T.CSF, T.DURA]
+    pos = [seq.index(int(t), seq.index(int(order[i - 1])) + 1 if i else 0) for i, t in enumerate(order)]
+    assert pos == sorted(pos), seq
+    after = seq[pos[-1] + 1 :]
+    assert after and after[0] in (int(T.FAT), int(T.DISC), int(T.BONE)), seq
+    assert int(T.DISC) in after or int(T.BONE) in after, seq
+    # No muscle between the ligament and the front of the canal.
+    between = seq[seq.index(int(T.LIGAMENT)) : pos[-1]]
+    assert not {int(T.MUSCLE), int(T.MULTIFIDUS), int(T.ERECTOR_SPINAE)} & set(between), seq
+
+
+def test_the_midline_over_a_spinous_process_hits_bone_under_the_ligament() -> None:
+    p = Patient.from_seed(5)
+    for level in LUMBAR_LEVELS:
+        v = next(v for v in p.vertebrae if v.level == level)
+        seq = runs(midline_column(p, v.spinous_y_m, depth_m=v.spinous_depth_m + 0.003))
+        assert seq[-1] == int(T.BONE) and int(T.CSF) not in seq, (level, seq)
+
+
+def test_a_paramedian_sagittal_line_crosses_the_laminae_at_each_level() -> None:
+    for seed in (2, 11):
+        p = Patient.from_seed(seed)
+        for side in (1.0, -1.0):
+            x = side * 0.015
+            for v in p.vertebrae[1:6]:
+                ys = v.spinous_y_m + np.linspace(-0.015, 0.015, 31)
+                zs = v.tip_z_m - np.linspace(0.0, 0.045, 91)
+                yy, zz = np.meshgrid(ys, zs, indexing="ij")
+                pts = np.stack([np.full(yy.size, x + v.spinous_x_m), yy.ravel(), zz.ravel()], axis=1)
+                assert inside_part(p, f"{v.level} lamina", pts), (seed, side, v.level)
+        # The articular processes (the facet joints) lie on the same line, between the levels.
+        joint = p.ground_truth()["facet_joints"][2]
+        ys = joint["y_m"] + np.linspace(-0.01, 0.01, 21)
+        zs = float(p.skin_z_m(0.015, joint["y_m"])) - np.linspace(0.0, 0.07, 141)
+        yy, zz = np.meshgrid(ys, zs, indexing="ij")
+        pts = np.stack([np.full(yy.size, joint["x_m"][0]), yy.ravel(), zz.ravel()], axis=1)
+        lower, upper = joint["name"].split("-")[1], joint["name"].split("-")[0]
+        assert inside_part(p, f"{lower} superior articular", pts) and inside_part(p, f"{upper} inferior articular", pts)
+
+
+def test_the_paramedian_bone_line_is_a_saw_tooth() -> None:
+    """Along x = 15 mm the bone surface rises and falls once per level (laminae, facet humps)."""
+    p = Patient.from_seed(4)
+    truth = p.ground_truth()
+    ys = np.arange(truth["spinous_y_m"]["L5"], truth["spinous_y_m"]["L1"], 0.0005)
+    depth = p.bone_depth_m(np.full(ys.size, 0.015), ys, max_depth_m=0.09)
+    assert np.isfinite(depth).mean() > 0.6
+    filled = np.where(np.isfinite(depth), depth, np.nanmax(np.where(np.isfinite(depth), depth, np.nan)))
+    swing = []
+    for lower, upper in zip(p.vertebrae[1:5], p.vertebrae[2:6], strict=True):
+        seg = filled[(ys >= lower.spinous_y_m) & (ys < upper.spinous_y_m)]
+        swing.append(float(seg.max() - seg.min()))
+    assert min(swing) > 0.003, swing  # at least 3 mm of relief per segment
+
+
+def test_labels_are_deterministic_per_seed() -> None:
+    xs = np.linspace(-0.04, 0.04, 81)
+    zs = np.linspace(0.0, -0.08, 161)
+
+    def frame(p: Patient) -> np.ndarray:
+        y = p.ground_truth()["gaps"][3]["y_m"]
+        xx, zz = np.meshgrid(xs, zs + float(p.skin_z_m(0.0, y)), indexing="ij")
+        return p.tissue_labels_xyz(xx, np.full_like(xx, y), zz)
+
+    a, b, c = frame(Patient.from_seed(13)), frame(Patient.from_seed(13)), frame(Patient.from_seed(14))
+    np.testing.assert_array_equal(a, b)
+    assert (a != c).mean() > 0.01
+    assert {int(T.LIGAMENTUM_FLAVUM), int(T.CSF), int(T.MULTIFIDUS), int(T.FASCIA)} <= set(np.unique(a).tolist())
+
+
+def test_shapes_vary_per_vertebra_not_one_template_scaled() -> None:
+    a, b = draw_spine(draw_subject(1)), draw_spine(draw_subject(2))
+
+    def proportions(spine_shapes: tuple) -> np.ndarray:  # type: ignore[type-arg]
+        return np.array([[s.canal_width_mm / s.body_width_mm, s.spinous_length_mm / s.body_depth_mm,
+                          s.lamina_height_mm / s.body_height_mm] for s in spine_shapes[1:6]])
+
+    pa, pb = proportions(a.shapes), proportions(b.shapes)
+    assert np.abs(pa - pb).max() > 0.03  # subjects differ in proportions, not only in size
+    l3, l4 = a.shapes[3], a.shapes[2]
+    assert l3.spinous_height_mm / l3.body_height_mm != pytest.approx(l4.spinous_height_mm / l4.body_height_mm, rel=1e-3)
+
+
+def test_tissue_acoustics_are_drawn_per_subject_within_their_ranges() -> None:
+    speeds = []
+    for seed in range(30):
+        p = Patient.from_seed(seed) if seed < 2 else None
+        d = draw_subject(seed)
+        for name, (lo, hi) in ACOUSTIC_RANGES.items():
+            assert lo <= getattr(d.acoustics, name) <= hi
+        speeds.append(d.acoustics.fat_sound_speed_m_s)
+        if p is not None:
+            assert p.tissues[T.FAT].sound_speed_m_s == d.acoustics.fat_sound_speed_m_s
+            assert p.tissues[T.FAT].impedance_mrayl == pytest.approx(0.935 * d.acoustics.fat_sound_speed_m_s / 1000)
+    assert np.std(speeds) > 5.0
+
+
+def test_population_table_is_generated() -> None:
+    text = population_markdown(12)
+    assert "| fat_mm |" in text and "correlation fat vs BMI" in text
+    assert "subjects with L1 beyond the sweep end | 0.000 |" in text
