@@ -183,7 +183,7 @@ def population_rows(n: int, first_seed: int = 0) -> dict[str, np.ndarray]:
     cols: dict[str, list[float]] = {k: [] for k in (
         "height_m", "bmi", "female", "lordosis_deg", "fat_mm", "skin_mm", "l3_tip_depth_mm",
         "spacing_mm", "l1_y_mm", "sweep_start_mm", "sweep_length_mm", "l3_canal_width_mm",
-        "l3_spinous_length_mm", "l4_l5_disc_mm", *ACOUSTIC_RANGES)}
+        "l3_spinous_length_mm", "l3_skin_to_canal_mm", "l4_l5_disc_mm", *ACOUSTIC_RANGES)}
     for seed in range(first_seed, first_seed + n):
         d = draw_subject(seed)
         spine = draw_spine(d)
@@ -198,6 +198,8 @@ def population_rows(n: int, first_seed: int = 0) -> dict[str, np.ndarray]:
             "sweep_start_mm": 1e3 * start, "sweep_length_mm": 1e3 * length,
             "l3_canal_width_mm": l3.canal_width_mm * spine.scales[3],
             "l3_spinous_length_mm": l3.spinous_length_mm * spine.scales[3],
+            "l3_skin_to_canal_mm": 1e3 * (d.skin_thickness_m + d.fat_thickness_m + d.supraspinous_m)
+            + l3.spinous_length_mm * spine.scales[3],
             "l4_l5_disc_mm": 1e3 * spine.disc_heights_m[2],
         }
         row.update({k: getattr(d.acoustics, k) for k in ACOUSTIC_RANGES})
@@ -234,6 +236,20 @@ def population_markdown(n: int, first_seed: int = 0) -> str:
         f"| subjects with BMI > 35 | {np.mean(rows['bmi'] > 35):.3f} |",
         f"| subjects with L1 beyond the sweep end | "
         f"{np.mean(rows['l1_y_mm'] > rows['sweep_start_mm'] + rows['sweep_length_mm']):.3f} |",
+        "",
+        "Beside published figures: skin to the posterior epidural space at L3-L4 (here: skin, fat, "
+        "supraspinous ligament and the L3 spinous length), MRI, Lee & Kim 2004: normal weight 37-44 mm, "
+        "overweight 43-49 mm, obese 52-59 mm.",
+        "",
+        "| BMI group | subjects | skin to canal at L3, mean (mm) | SD |",
+        "|---|---:|---:|---:|",
+    ]
+    depth = rows["l3_skin_to_canal_mm"]
+    for label, lo, hi in (("< 25", 0.0, 25.0), ("25-30", 25.0, 30.0), (">= 30", 30.0, 99.0)):
+        sel = (rows["bmi"] >= lo) & (rows["bmi"] < hi)
+        if sel.any():
+            lines.append(f"| {label} | {int(sel.sum())} | {depth[sel].mean():.1f} | {depth[sel].std():.1f} |")
+    lines += [
         "",
         "Sources (details in the docstrings): NCD-RisC 2016 (height); WHO Europe / NHANES (BMI); "
         "Roussouly et al. 2005 (lordosis); Ravi et al. 2011, Lee & Kim 2004, Bahk et al. 1998, "

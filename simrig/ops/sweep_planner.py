@@ -1,5 +1,6 @@
 """The default scan: from the sacrum up the spine at constant speed and force (seed 6.2.3), transverse
-or paramedian sagittal."""
+or paramedian sagittal.  Without a length the sweep follows the subject: it starts at the subject's
+drawn offset (within 15 mm of the S1 tubercle, as a hand placing the probe would) and ends past L1."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from simrig.controller import Pose, matrix_to_quat, quat_to_matrix
 from simrig.ops.common import SubjectConfig, pose_msg
-from simrig.sweep import SweepConfig, default_force_n, sweep_setpoint
+from simrig.sweep import SweepConfig, default_force_n, subject_sweep_span_m, sweep_setpoint
 from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW
 from sonoflow.messages import ProbeCommand, Tick, stamp_ns_of
 from sonoflow.operator import Context, Operator, Yields
@@ -28,7 +29,11 @@ class SweepPlanner(Operator):
         model_config = ConfigDict(frozen=True, extra="forbid")
         subject: SubjectConfig = SubjectConfig()
         speed_mm_s: float = Field(20.0, gt=0, le=50, description="the seed swept at 12, 20 and 40 mm/s")
-        length_mm: float = Field(200.0, gt=0)
+        length_mm: float | None = Field(
+            None, gt=0, description="None: from the start to past L1 and the gap above it, for this subject")
+        start_offset_mm: float | None = Field(
+            None, ge=-15, le=15, description="start along the spine from the S1 tubercle; None: the subject's "
+                                              "drawn offset (within 15 mm) when the length follows the subject, else 0")
         force_n: float | None = Field(default=None, gt=0, description="None: 10 N below BMI 23, 15 N above")
         hold_s: float = Field(0.5, ge=0, description="keep commanding the end pose this long")
         orientation: Literal["transverse", "paramedian_sagittal"] = "transverse"
@@ -45,19 +50,31 @@ class SweepPlanner(Operator):
         self.patient = cfg.subject.build(ctx.seed)
         force_n = cfg.force_n if cfg.force_n is not None else default_force_n(self.patient.params.bmi)
         sagittal = cfg.orientation == "paramedian_sagittal"
+        if cfg.start_offset_mm is not None:
+            start_m = cfg.start_offset_mm / 1000
+        else:
+            start_m = self.patient.draw.sweep_start_offset_m if cfg.length_mm is None else 0.0
+        if cfg.length_mm is None:
+            tips = tuple(v.spinous_y_m for v in self.patient.vertebrae)
+            length_m = subject_sweep_span_m(start_m, tips, self.patient.spacings_m)[1]
+        else:
+            length_m = cfg.length_mm / 1000
         self.sweep = SweepConfig(
             speed_mps=cfg.speed_mm_s / 1000,
-            length_m=cfg.length_mm / 1000,
+            length_m=length_m,
             force_n=force_n,
-            start_patient_xy_m=(cfg.lateral_offset_mm / 1000 if sagittal else 0.0, 0.0),
+            start_patient_xy_m=(cfg.lateral_offset_mm / 1000 if sagittal else 0.0, start_m),
             quat_patient_xyzw=tuple(matrix_to_quat(SAGITTAL_ROTATION)) if sagittal else TRANSVERSE_QUAT_XYZW,
             skin_chord_m=ARRAY_LENGTH_M if (sagittal if cfg.follow_skin is None else cfg.follow_skin) else None,
         )
         self._done_ns: int | None = None
+        self._t0_ns: int | None = None
 
     def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
         stamp_ns = stamp_ns_of(msg) or 0
-        point = sweep_setpoint(stamp_ns, self.sweep, self.patient)
+        if self._t0_ns is None:  # the sweep starts at the first tick (0 in sim time, now in wall time)
+            self._t0_ns = stamp_ns
+        point = sweep_setpoint(stamp_ns - self._t0_ns, self.sweep, self.patient)
         if point.phase == "done":
             self._done_ns = stamp_ns if self._done_ns is None else self._done_ns
             if stamp_ns - self._done_ns >= ctx.config.hold_s * 1e9:

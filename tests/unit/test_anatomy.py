@@ -199,3 +199,18 @@ def test_population_table_is_generated() -> None:
     text = population_markdown(12)
     assert "| fat_mm |" in text and "correlation fat vs BMI" in text
     assert "subjects with L1 beyond the sweep end | 0.000 |" in text
+
+
+def test_the_planner_follows_the_subject_unless_told_a_length() -> None:
+    from simrig.ops.sweep_planner import SweepPlanner
+    from sonoflow.harness import run_operator
+
+    tick_ns = 50_000_000
+    own = run_operator(SweepPlanner, config={"speed_mm_s": 50}, timers={"tick": tick_ns}, seed=4)
+    ys = [m.target.position.y for _, m in own]
+    p = Patient.from_seed(4)
+    assert ys[0] == pytest.approx(p.draw.sweep_start_offset_m, abs=1e-9) and ys[0] != 0.0
+    assert max(ys) > p.ground_truth()["spinous_y_m"]["L1"] + 0.5 * p.spacings_m[5]
+    fixed = run_operator(SweepPlanner, config={"speed_mm_s": 50, "length_mm": 30}, timers={"tick": tick_ns}, seed=4)
+    fixed_ys = [m.target.position.y for _, m in fixed]
+    assert fixed_ys[0] == 0.0 and max(fixed_ys) == pytest.approx(0.030, abs=1e-9)
