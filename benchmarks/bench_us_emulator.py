@@ -1,8 +1,13 @@
-"""Frames per second of the ultrasound emulator, fast path against the per-scanline reference.
+"""Frames per second of the ultrasound emulator: before this issue's realism work, now, and the
+per-scanline reference, on the same subject in the same process.
 
-Run from the repository root: ``python benchmarks/bench_us_emulator.py [--frames N]``.
-Both paths render the same frames of the same subject in the same process on one thread
-(BLAS/OpenMP pinned before numpy is imported), and the table says how far apart they are.
+Run from the repository root: ``python benchmarks/bench_us_emulator.py [--frames N] [--before REV]``.
+One thread (BLAS/OpenMP pinned before numpy is imported).  "before" is ``simrig/ultrasound.py`` at
+git revision ``--before`` (default: the last revision before the split into ``simrig/us/``),
+loaded from git into this process; it renders the same poses.  The paths are timed frame by frame
+in turn (A B A B ...), so a machine whose speed drifts (other processes, clock) slows them alike.
+"Labels" is the part of a frame spent in the medium's ``tissue_labels_xyz`` (the anatomy, not the
+emulator), measured on the "now" path.
 """
 
 from __future__ import annotations
@@ -13,86 +18,147 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import importlib.util  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
+from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
+from types import ModuleType  # noqa: E402
+from typing import Any  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
 from simrig.patient import Patient  # noqa: E402
 from simrig.ultrasound import (  # noqa: E402
-    Frame,
     ProbeGeometry,
+    draw_session_settings,
     probe_pose,
     render_frame,
     render_frame_reference,
 )
+from simrig.us.realism import cpu_model  # noqa: E402
+
+#: The emulator before the issue-9 work (the commit before ``simrig/us/`` existed).
+BEFORE_REV = "6388e70"
 
 
-def _time_frames(render: Callable[[int], Frame], count: int) -> list[float]:
-    out = []
-    for k in range(count):
-        start = time.perf_counter()
-        render(k)
-        out.append(time.perf_counter() - start)
-    return out
+def load_before(rev: str) -> ModuleType | None:
+    """``simrig/ultrasound.py`` at ``rev`` as a module (None if git or the revision is missing)."""
+    try:
+        src = subprocess.run(["git", "show", f"{rev}:simrig/ultrasound.py"], cwd=ROOT, capture_output=True,
+                             check=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    path = Path(tempfile.mkdtemp()) / "ultrasound_before.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("ultrasound_before", path)
+    if spec is None or spec.loader is None:
+        return None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["ultrasound_before"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+class _CountingMedium:
+    """A medium that times its ``tissue_labels_xyz`` calls (everything else passes through)."""
+
+    def __init__(self, medium: Any) -> None:
+        self._m = medium
+        self.seconds = 0.0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._m, name)
+
+    def tissue_labels_xyz(self, *args: Any) -> Any:
+        t = time.perf_counter()
+        out = self._m.tissue_labels_xyz(*args)
+        self.seconds += time.perf_counter() - t
+        return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--frames", type=int, default=60, help="fast-path frames per case")
-    parser.add_argument("--reference-frames", type=int, default=2, help="reference frames per case")
+    parser.add_argument("--frames", type=int, default=40, help="frames per path and case")
+    parser.add_argument("--reference-frames", type=int, default=1, help="reference frames per case")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--before", default=BEFORE_REV, help="git revision of the 'before' emulator")
     args = parser.parse_args()
 
+    before = load_before(args.before)
     patient = Patient.from_seed(args.seed)
     truth = patient.ground_truth()
-    y0 = truth["spinous_y_m"]["L5"]
-    y1 = truth["spinous_y_m"]["L1"]
+    y0, y1 = truth["spinous_y_m"]["L5"], truth["spinous_y_m"]["L1"]
+    session = np.random.default_rng(np.random.SeedSequence([args.seed, 0, 0x5E55]))
     cases = [
-        ("linear, transverse sweep", ProbeGeometry.linear(), "transverse"),
-        ("trapezoid, paramedian", ProbeGeometry.trapezoidal(), "paramedian_sagittal"),
+        ("linear, transverse", ProbeGeometry.linear(), "transverse", "linear"),
+        ("trapezoid, paramedian", ProbeGeometry.trapezoidal(), "paramedian_sagittal", "trapezoidal"),
     ]
-    print(f"subject seed {args.seed}: {patient.params}")
-    print("one thread; 256 scanlines x 512 samples; 2 N; poses stepped along L5..L1")
+    print(f"CPU: {cpu_model()}; python {sys.version.split()[0]}, numpy {np.__version__}")
+    print(f"subject seed {args.seed}; one thread; 256 scanlines x 512 samples; 5 N; poses stepped along L5..L1;")
+    print("realism on: side lobes, elevation slices, session gain/TGC/dynamic range, dry gel, receiver noise")
     print()
-    header = f"{'case':<26} {'path':<10} {'frames':>6} {'ms/frame (median)':>18} {'frames/s':>9} {'speed-up':>9}"
-    print(header)
-    print("-" * len(header))
-    for name, probe, orientation in cases:
-        assert probe.n_lines == 256 and probe.n_samples == 512
-        n_fast = max(args.frames, 1)
-        poses = [probe_pose(patient, y0 + (y1 - y0) * k / max(n_fast - 1, 1), orientation) for k in range(n_fast)]
-        render_frame(patient, poses[0], probe, force_n=2.0)  # warm the caches (tables, PSF)
+    head = f"{'case':<24} {'path':<26} {'frames':>6} {'ms/frame':>9} {'frames/s':>9} {'labels ms':>10}"
+    print(head)
+    print("-" * len(head))
+    for name, base, orientation, kind in cases:
+        probe = draw_session_settings(base, session)
+        n = max(args.frames, 1)
+        poses = [probe_pose(patient, y0 + (y1 - y0) * k / max(n - 1, 1), orientation) for k in range(n)]
+        counting = _CountingMedium(patient)
+        plain = replace(probe, side_lobe_energy_db=-300.0, elevation_aperture_m=0.0, gel_dryness=0.0)
 
-        def fast(k: int, probe: ProbeGeometry = probe, poses: list[np.ndarray] = poses) -> Frame:
-            return render_frame(patient, poses[k], probe, force_n=2.0)
+        def now(k: int, medium: Any = counting, probe: ProbeGeometry = probe, poses: list = poses) -> object:
+            return render_frame(medium, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
 
-        stride = n_fast // max(args.reference_frames, 1)
+        def now_plain(k: int, probe: ProbeGeometry = plain, poses: list = poses) -> object:
+            return render_frame(patient, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
 
-        def reference(
-            k: int, probe: ProbeGeometry = probe, poses: list[np.ndarray] = poses, stride: int = stride
-        ) -> Frame:
-            return render_frame_reference(patient, poses[k * stride], probe, force_n=2.0)
+        paths: list[tuple[str, Callable[[int], object]]] = [("now (realism on)", now)]
+        if before is not None:
+            old_probe = before.ProbeGeometry.linear() if kind == "linear" else before.ProbeGeometry.trapezoidal()
 
-        t_fast = statistics.median(_time_frames(fast, n_fast))
-        t_ref = statistics.median(_time_frames(reference, max(args.reference_frames, 1)))
-        a = render_frame(patient, poses[0], probe, force_n=2.0).bmode.astype(int)
-        b = render_frame_reference(patient, poses[0], probe, force_n=2.0).bmode.astype(int)
-        diff = np.abs(a - b)
-        n_ref = args.reference_frames
-        print(f"{name:<26} {'fast':<10} {n_fast:>6} {t_fast * 1e3:>18.1f} {1.0 / t_fast:>9.1f} {t_ref / t_fast:>8.0f}x")
-        print(f"{'':<26} {'reference':<10} {n_ref:>6} {t_ref * 1e3:>18.1f} {1.0 / t_ref:>9.2f} {'1x':>9}")
-        print(
-            f"{'':<26} agreement: mean |diff| {diff.mean():.3f} grey levels, max {diff.max()}, "
-            f"{(diff > 2).mean() * 100:.3f} % of pixels differ by more than 2"
-        )
+            def then(k: int, probe: Any = old_probe, poses: list = poses) -> object:
+                assert before is not None
+                return before.render_frame(patient, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
+
+            paths.append((f"before ({args.before})", then))
+        paths.append(("now, side lobes/elev. off", now_plain))
+        for _, render in paths:  # warm the caches (tables, PSF)
+            render(0)
+        counting.seconds = 0.0
+        times: list[list[float]] = [[] for _ in paths]
+        for k in range(n):
+            for p, (_, render) in enumerate(paths):
+                t = time.perf_counter()
+                render(k)
+                times[p].append(time.perf_counter() - t)
+        labels_ms = counting.seconds / n * 1e3
+        for p, (path, _) in enumerate(paths):
+            med = statistics.median(times[p])
+            lab = f"{labels_ms:>10.1f}" if p == 0 else f"{'':>10}"
+            print(f"{name if p == 0 else '':<24} {path:<26} {n:>6} {med * 1e3:>9.1f} {1.0 / med:>9.1f} {lab}")
+        stride = max(n // max(args.reference_frames, 1), 1)
+        ref_t = []
+        for k in range(0, n, stride)[: max(args.reference_frames, 1)]:
+            t = time.perf_counter()
+            ref = render_frame_reference(patient, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
+            ref_t.append(time.perf_counter() - t)
+            fast = render_frame(patient, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
+            diff = np.abs(fast.bmode.astype(int) - ref.bmode.astype(int))
+        med = statistics.median(ref_t)
+        print(f"{'':<24} {'reference (per line)':<26} {len(ref_t):>6} {med * 1e3:>9.1f} {1.0 / med:>9.2f}")
+        print(f"{'':<24} agreement fast vs reference: mean |diff| {diff.mean():.3f} grey levels, max {diff.max()}, "
+              f"{(diff > 2).mean() * 100:.3f} % of pixels differ by more than 2")
     print()
-    print("goal: >= 60 frames/s for the fast path")
+    print("goal: >= 60 frames/s for 'now (realism on)' on one core of a 2.0 GHz Xeon")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from simrig.us._util import (
     _read_only,
 )
 from simrig.us.beam import _psf
-from simrig.us.elevation import mix_side_slices
+from simrig.us.elevation import mix_side_slices, side_terms
 from simrig.us.geometry import ProbeGeometry
 from simrig.us.properties import ScanlineProperties
 from simrig.us.tables import _LOSS_BITS, _tables
@@ -87,13 +87,16 @@ def echo_amplitudes(props: ScanlineProperties, tissues: tuple[Tissue, ...], prob
     weights = incidence_weights(props.first_bone, probe)
     echo = np.empty(props.labels.shape, dtype=np.complex64)
     spec = np.empty(props.labels.shape, dtype=np.float32)
-    for sl in _line_blocks(props.labels.shape[0]):
+    rows = props.side_rows
+    n_lines = props.labels.shape[0]
+    terms = (np.empty((2, n_lines), np.float32), np.empty(n_lines, np.float32), np.empty(n_lines, np.float32))
+    for sl in _line_blocks(n_lines):
         _echo_block(
-            props.labels[sl], props.speckle[sl], props.first_bone[sl], weights[sl], tissues, probe, echo[sl], spec[sl]
+            props.labels[sl], props.speckle[sl], props.first_bone[sl], weights[sl], tissues, probe, echo[sl], spec[sl],
+            None if rows is None else rows[:, sl], (terms[0][:, sl], terms[1][sl], terms[2][sl]),
         )
     mix_side_slices(
-        echo, spec, props.labels, props.speckle, props.first_bone, weights, props.side_rows, tissues, probe,
-        _scatter_scale(probe),
+        echo, spec, props.labels, props.speckle, props.first_bone, weights, rows, terms, tissues, _scatter_scale(probe)
     )
     _add_reverberation(echo, spec, probe)
     if props.coupling is not None:
@@ -112,9 +115,12 @@ def _echo_block(
     probe: ProbeGeometry,
     echo: ComplexArray,
     spec: Float32Array,
+    rows: NDArray[np.intp] | None = None,
+    terms: tuple[Float32Array, Float32Array, Float32Array] | None = None,
 ) -> None:
     """:func:`echo_amplitudes` for a block of lines, before reverberation: the echo and its
-    specular part, written into ``echo`` and ``spec``."""
+    specular part, written into ``echo`` and ``spec``; with the side slices' ``rows``, their
+    :func:`simrig.us.elevation.side_terms` into ``terms``."""
     tab = _tables(tissues, probe)
     labels = labels_i8.astype(np.intp)
     # Interfaces from (label above, label) pairs; the face is coupled through gel.
@@ -140,8 +146,11 @@ def _echo_block(
     np.multiply(rho, spec_loss, out=spec)
     hit = np.flatnonzero(first >= 0)
     spec[hit, first[hit]] *= weights[hit]
-    scale = np.multiply(transmission, spec_loss, out=spec_loss)
+    scale = np.multiply(transmission, spec_loss)
     scale *= _scatter_scale(probe)[None, :]
+    if rows is not None and terms is not None:
+        for t, part in zip(terms, side_terms(spec_loss, scale, labels_i8, first, rows, tissues, probe), strict=True):
+            t[...] = part
     # Real factors and terms act on the (re, im) parts directly: no complex temporaries.
     echo_parts, speckle_parts = echo.view(np.float32), speckle.view(np.float32)
     echo_real = echo_parts[:, 0::2]

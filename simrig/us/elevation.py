@@ -5,8 +5,9 @@ Model (an argued approximation, cheaper than rendering several slices): the two-
 profile (:func:`simrig.us.beam.elevation_sigma_m`, 0.5-3 mm FWHM for an L8-3-like lens) is
 sampled at three sub-slices, ``y = 0, +-sqrt(3) sigma`` with weights 2/3, 1/6, 1/6 (Gauss-Hermite
 quadrature of the Gaussian profile).  The centre slice is the full render.  For each side slice
-only the first bone along each line is looked up (every ``_LINE_STRIDE``-th line, interpolated
-across: bone surfaces are smooth on that scale); where a side slice meets bone at another depth
+only the first bone along each line is looked up (every ``_LINE_STRIDE``-th line and
+``_DEPTH_STRIDE``-th sample, interpolated across lines: bone surfaces are smooth on that
+scale); where a side slice meets bone at another depth
 than the centre slice, its echo is the centre slice's soft tissue continued down to its own
 bone, that bone's specular echo, and shadow below.  Soft tissue above the bone is taken from
 the centre slice (its speckle decorrelates over a slice thickness in reality; sharing it keeps
@@ -29,7 +30,7 @@ from simrig.us._util import BoolArray, ComplexArray, Float32Array, FloatArray, _
 from simrig.us.beam import elevation_sigma_m
 from simrig.us.geometry import ProbeGeometry, _points
 from simrig.us.phantoms import Medium
-from simrig.us.tables import _LOSS_BITS, _tables
+from simrig.us.tables import _tables
 
 #: Gauss-Hermite nodes (in sigmas) and weights of the side slices; the centre has the rest.
 SIDE_NODES = (-math.sqrt(3.0), math.sqrt(3.0))
@@ -37,6 +38,9 @@ SIDE_WEIGHT = 1.0 / 6.0
 CENTRE_WEIGHT = 1.0 - 2.0 * SIDE_WEIGHT
 #: Side slices are looked up on every this many lines (the bone surface is interpolated between).
 _LINE_STRIDE = 4
+#: ... and every this many samples in depth: a side slice's bone within this of the centre's
+#: counts as the same (below the axial resolution), so only real differences mix.
+_DEPTH_STRIDE = 2
 #: Display depth per physical depth for lines whose centre slice meets no bone (c0 / soft tissue).
 _SOFT_DISPLAY_RATIO = 1540.0 / 1560.0
 
@@ -58,7 +62,7 @@ def side_slice_bone_depths_m(
     coarse = np.unique(np.r_[np.arange(0, n_lines, _LINE_STRIDE), n_lines - 1])
     y_axis = _as_matrix(world_from_probe)[:3, 1]
     n_support = round(SUPPORT_DEPTH_M / du)
-    centres = (np.arange(n_support) + 0.5) * du
+    centres = (np.arange(0, n_support, _DEPTH_STRIDE) + 0.5) * du  # a subset of the centre slice's
     bones = np.array([t.is_bone for t in medium.tissues])
     sigma = elevation_sigma_m(np.minimum(support_m[coarse], SUPPORT_DEPTH_M), probe)
     out = np.empty((2, n_lines))
@@ -69,7 +73,7 @@ def side_slice_bone_depths_m(
         pts = _points(shifted, dirs[coarse], gap_m[coarse, None] + centres[None, :])
         lab = _checked_labels(medium.tissue_labels_xyz(*pts), medium.tissues, "medium.tissue_labels_xyz")
         bone = bones[lab]
-        depth = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * du, np.inf)
+        depth = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * (_DEPTH_STRIDE * du), np.inf)
         depth = np.maximum(depth, du)
         # Between two coarse lines with bone: linear; else the nearer coarse line's value.
         finite = np.isfinite(depth)
@@ -118,7 +122,7 @@ def side_slice_rows(
     The undeformed depth goes through the line's compression (:func:`simrig.us.properties._compress`
     inverted); the echo time per physical depth is the centre slice's own at its bone (the same
     tissue above), else that of soft tissue.  Where the side slice meets the bone where the
-    centre slice does, the row is the centre's exactly (no rounding difference)."""
+    centre slice does (to the lookup's depth step), the row is the centre's exactly."""
     n = probe.n_samples
     du = probe.sample_spacing_m
 
@@ -143,10 +147,38 @@ def side_slice_rows(
         found = np.isfinite(s) & coupled
         t = physical(np.where(found, s, 0.0))
         r = np.rint(t * ratio / du).astype(np.intp)
-        same = found & has_bone & (np.where(found & has_bone, s, 0.0) == np.where(found & has_bone, raw_support_m, 0.0))
+        both = found & has_bone
+        gap = np.where(both, s, 0.0) - np.where(both, raw_support_m, 0.0)
+        same = both & (gap > -1e-12) & (gap < _DEPTH_STRIDE * du - 1e-12)
         r = np.where(same, first_bone, r)
         rows[j] = np.where(found & (r < n), np.maximum(r, 0), n)
     return rows
+
+
+def side_terms(
+    loss: Float32Array,
+    scale: Float32Array,
+    labels: NDArray[np.int8],
+    first_bone: NDArray[np.intp],
+    rows: NDArray[np.intp],
+    tissues: tuple[Tissue, ...],
+    probe: ProbeGeometry,
+) -> tuple[Float32Array, Float32Array, Float32Array]:
+    """What :func:`mix_side_slices` needs of each line's echo chain, gathered where it is at hand
+    (the fast path's blocks, the reference's lines): the specular loss at each side slice's
+    bone row (``(2, n)``; continued through the tissue above the centre slice's bone when
+    deeper), the diffuse-scatter factor just above the bone, and that
+    tissue's attenuation per sample (nepers, two-way)."""
+    n_lines, n = labels.shape
+    line = np.arange(n_lines)
+    r0 = np.where(first_bone >= 0, first_bone, n)
+    ref = np.clip(r0 - 1, 0, n - 1)
+    atten = _tables(tissues, probe).atten_np[labels[line, ref].astype(np.intp)]
+    loss_ref = loss[line, ref]
+    deeper = np.maximum(rows - r0[None, :] + 1, 0)
+    loss_at = np.where(rows < r0[None, :], loss[line[None, :], np.clip(rows, 0, n - 1)],
+                       loss_ref[None, :] * np.exp(-atten[None, :] * deeper))
+    return np.asarray(loss_at, np.float32), np.asarray(scale[line, ref], np.float32), np.asarray(atten, np.float32)
 
 
 def mix_side_slices(
@@ -157,62 +189,64 @@ def mix_side_slices(
     first_bone: NDArray[np.intp],
     weights: Float32Array,
     rows: NDArray[np.intp] | None,
+    terms: tuple[Float32Array, Float32Array, Float32Array],
     tissues: tuple[Tissue, ...],
-    probe: ProbeGeometry,
     scatter_scale: Float32Array,
 ) -> None:
     """Replace ``echo`` and ``spec`` (in place) by the elevation-weighted sum of the centre and
-    side slices, on the lines where a side slice meets bone elsewhere (see the module)."""
+    side slices, on the lines where a side slice meets bone elsewhere (see the module).
+
+    With ``T`` the centre slice's echo above its bone and the tissue above continued below it
+    (its speckle, the scatter factor just above the bone, attenuated on), a side slice is
+    ``T`` above its own bone row, a specular spike there, and shadow below; the sum is
+    ``c E0 + m(i) T + spikes`` with ``c`` the weight of the slices that agree with the centre
+    and ``m(i)`` the weight of the others still above their bone at sample ``i``."""
     if rows is None:
         return
     n = labels.shape[1]
     r0 = np.where(first_bone >= 0, first_bone, n)
-    lines = np.flatnonzero(np.any(rows != r0[None, :], axis=0))
+    differ = rows != r0[None, :]
+    lines = np.flatnonzero(differ.any(axis=0))
     if lines.size == 0:
         return
-    tab = _tables(tissues, probe)
-    n_lab = len(tissues)
-    bone_label = next(k for k, t in enumerate(tissues) if t.is_bone)
-    lab = labels[lines].astype(np.intp)
-    pair = np.empty_like(lab)
-    pair[:, 0] = 0  # the face is coupled through gel (label 0)
-    pair[:, 1:] = lab[:, :-1]
-    pair *= n_lab
-    pair += lab
-    step = np.take(tab.pair_step_fixed, pair)
-    above = np.cumsum(step, axis=1)
-    above -= step
-    loss = np.exp(above.astype(np.float64) * 2.0**-_LOSS_BITS)
-    transmission = np.take(tab.pair_rho_t, pair).imag.astype(np.float64)
-    i = np.arange(n)[None, :]
-    r0k = r0[lines][:, None]
-    ref = np.clip(r0k - 1, 0, n - 1)
-    # Below the centre slice's bone, the tissue above it continued (its attenuation per sample).
-    lab_above = np.take_along_axis(lab, ref, axis=1)
-    decay = np.exp(-tab.atten_np[lab_above].astype(np.float64) * np.maximum(i - r0k + 1, 0))
-    below = i >= r0k
-    loss_cont = np.where(below, np.take_along_axis(loss, ref, axis=1) * decay, loss)
-    scale = np.where(below, np.take_along_axis(transmission * loss, ref, axis=1) * decay, transmission * loss)
-    tissue = speckle[lines] * (scale * scatter_scale[None, :]).astype(np.float32)
-    new_echo = CENTRE_WEIGHT * echo[lines]
-    new_spec = CENTRE_WEIGHT * spec[lines]
-    rho_to_bone = np.take(tab.pair_rho_t, np.arange(n_lab) * n_lab + bone_label).real
+    loss_at, scale_ref, atten = (t[..., lines] for t in terms)
+    k = lines.size
+    i = np.arange(n, dtype=np.float32)[None, :]
+    r0k = r0[lines]
+    rk = rows[:, lines]
+    dk = differ[:, lines]
+    # T below the centre's bone: speckle x scale just above it, attenuated on.
+    below = np.maximum(i - (r0k[:, None] - 1).astype(np.float32), 0.0)
+    factor = np.exp(-atten[:, None] * below)
+    factor *= scale_ref[:, None] / scatter_scale[np.clip(r0k - 1, 0, n - 1)][:, None]
+    factor *= scatter_scale[None, :]
+    base = echo[lines]
+    tissue = speckle[lines] * factor
+    above0 = i < r0k[:, None]
+    tissue[above0] = base[above0]
+    # Weights: c for slices agreeing with the centre, m(i) for the others above their bone.
+    c = CENTRE_WEIGHT + SIDE_WEIGHT * np.sum(~dk, axis=0).astype(np.float32)
+    m = np.zeros((k, n), dtype=np.float32)
     for j in range(2):
-        rj = rows[j, lines]
-        same = rj == r0[lines]
-        part = np.where(i < rj[:, None], tissue, 0.0).astype(np.complex64)
-        spike = np.zeros((lines.size, n), dtype=np.float32)
-        hit = np.flatnonzero((rj < n) & ~same)
-        if hit.size:
-            rr = rj[hit]
-            above_label = lab[hit, np.clip(np.minimum(rr, r0[lines][hit]) - 1, 0, n - 1)]
-            # Incidence weight of the line's own bone surface, or of the nearest line whose centre
-            # slice meets bone (the same surface, seen from the side slice).
-            w_inc = weights[nearest_bone_line(first_bone)[lines][hit]]
-            spike[hit, rr] = rho_to_bone[above_label] * loss_cont[hit, rr] * w_inc
-        part += spike
-        new_echo += SIDE_WEIGHT * np.where(same[:, None], echo[lines], part)
-        new_spec += SIDE_WEIGHT * np.where(same[:, None], spec[lines], spike)
+        m += np.where(dk[j][:, None] & (i < rk[j][:, None]), np.float32(SIDE_WEIGHT), np.float32(0.0))
+    new_echo = base * c[:, None]
+    new_echo += tissue * m
+    new_spec = spec[lines] * c[:, None]
+    tab_bone = next(q for q, t in enumerate(tissues) if t.is_bone)
+    z = np.array([t.impedance_mrayl for t in tissues], dtype=np.float64)
+    rho_to_bone = ((z[tab_bone] - z) / (z[tab_bone] + z)).astype(np.float32)
+    nearest = nearest_bone_line(first_bone)[lines]
+    for j in range(2):
+        hit = np.flatnonzero(dk[j] & (rk[j] < n))
+        if hit.size == 0:
+            continue
+        rr = rk[j, hit]
+        above_label = labels[lines[hit], np.clip(np.minimum(rr, r0k[hit]) - 1, 0, n - 1)].astype(np.intp)
+        # Incidence weight of the line's own bone surface, or of the nearest line whose centre
+        # slice meets bone (the same surface, seen from the side slice).
+        spike = SIDE_WEIGHT * rho_to_bone[above_label] * loss_at[j, hit] * weights[nearest[hit]]
+        new_echo[hit, rr] += spike
+        new_spec[hit, rr] += spike
     echo[lines] = new_echo
     spec[lines] = new_spec
 

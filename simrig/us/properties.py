@@ -163,6 +163,44 @@ def _no_contact(probe: ProbeGeometry, gap_m: FloatArray) -> ScanlineProperties:
 
 
 
+def grid_labels(
+    medium: Medium, origins: FloatArray, dirs: FloatArray, gap_m: FloatArray, centres_m: FloatArray
+) -> LabelArray:
+    """Tissue at ``origin + (gap + centre) * dir`` for every line and depth, ``(lines, depths)``.
+
+    Why: the medium's lookup is the largest single cost of a frame.  Looked up first on every
+    second line and depth; a 2 x 2 cell whose four corners agree is filled with that tissue,
+    the rest (cells on a boundary, the last odd line or depth) is looked up point by point.
+    Exact for any structure at least two samples thick and two lines wide (0.27 mm and 0.3 mm
+    with the default probe: thinner than any layer of the patient model); a quarter of the
+    lookups plus the boundaries, about 40 % in all.
+    """
+    n_lines, n_depths = origins.shape[0], centres_m.size
+    ml, md = (n_lines + 1) // 2, (n_depths + 1) // 2
+    li, di = np.arange(ml) * 2, np.arange(md) * 2
+    coarse = medium.tissue_labels_xyz(*_points(origins[li], dirs[li], gap_m[li, None] + centres_m[None, di]))
+    coarse = np.asarray(coarse, dtype=np.int8)
+    out = np.empty((n_lines, n_depths), dtype=np.int8)
+    # Cells (i, j) span lines 2i..2i+1 and depths 2j..2j+1, with corners at coarse i..i+1, j..j+1.
+    c00 = coarse[:-1, :-1]
+    uniform = (c00 == coarse[1:, :-1]) & (c00 == coarse[:-1, 1:]) & (c00 == coarse[1:, 1:])
+    full = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)[:n_lines, :n_depths]
+    out[...] = full
+    todo = np.ones((ml, md), dtype=bool)
+    todo[:-1, :-1] = ~uniform
+    cell_l, cell_d = np.nonzero(todo)
+    fl = (cell_l[:, None] * 2 + np.array([0, 0, 1, 1])[None, :]).ravel()
+    fd = (cell_d[:, None] * 2 + np.array([0, 1, 0, 1])[None, :]).ravel()
+    keep = (fl < n_lines) & (fd < n_depths) & ~((fl % 2 == 0) & (fd % 2 == 0))
+    fl, fd = fl[keep], fd[keep]
+    if fl.size:
+        dist = gap_m[fl] + centres_m[fd]
+        pts = _points(origins[fl], dirs[fl], dist[:, None])
+        found = medium.tissue_labels_xyz(pts[0][:, 0], pts[1][:, 0], pts[2][:, 0])
+        out[fl, fd] = np.asarray(found, dtype=np.int8)
+    return out
+
+
 def scanline_properties(
     medium: Medium, world_from_probe: object, probe: ProbeGeometry, *, force_n: float
 ) -> ScanlineProperties:
@@ -176,17 +214,15 @@ def scanline_properties(
 
     # Undeformed tissue along each line from the skin down (sample k covers [k, k+1) du):
     # gives the support, the first bone within SUPPORT_DEPTH_M.
-    centres = (np.arange(_undeformed_samples(probe)) + 0.5) * du
+    centres = np.asarray((np.arange(_undeformed_samples(probe)) + 0.5) * du, dtype=np.float64)
     n_support = round(SUPPORT_DEPTH_M / du)
     blocks = _line_blocks(n_lines)
-    undeformed = []
+    grid = _checked_labels(grid_labels(medium, origins, dirs, gap, centres), medium.tissues, "medium.tissue_labels_xyz")
+    undeformed = [grid[sl] for sl in blocks]
     support = np.empty(n_lines)
-    for sl in blocks:
-        lab_s = medium.tissue_labels_xyz(*_points(origins[sl], dirs[sl], gap[sl, None] + centres[None, :]))
-        lab_s = _checked_labels(lab_s, medium.tissues, "medium.tissue_labels_xyz")
+    for sl, lab_s in zip(blocks, undeformed, strict=True):
         bone = _is_bone(lab_s[:, :n_support], medium.tissues)
         support[sl] = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * du, SUPPORT_DEPTH_M)
-        undeformed.append(lab_s)
     raw_support = np.maximum(support, du)
     support = support_envelope_m(raw_support, probe)
 

@@ -12,10 +12,17 @@ from simrig.us._util import Float32Array, FloatArray, LabelArray
 from simrig.us.beam import _psf
 from simrig.us.display import NOISE_LEVEL, _electronic_noise, log_compress, time_gain
 from simrig.us.echo import _REVERB_MIN_DEPTH_M, _REVERB_WINDOW_M, SCATTER_AMPLITUDE
-from simrig.us.elevation import mix_side_slices, side_slices
+from simrig.us.elevation import mix_side_slices, side_slices, side_terms
 from simrig.us.geometry import ProbeGeometry, _physical_samples, _points, _undeformed_samples, _world_lines
 from simrig.us.phantoms import Medium
-from simrig.us.properties import ScanlineProperties, _no_contact, extra_push_m, line_coupling, support_envelope_m
+from simrig.us.properties import (
+    ScanlineProperties,
+    _no_contact,
+    extra_push_m,
+    grid_labels,
+    line_coupling,
+    support_envelope_m,
+)
 from simrig.us.render import Frame, _assemble
 from simrig.us.speckle import speckle_field
 
@@ -32,7 +39,9 @@ def render_frame_reference(
 
     Written separately on purpose (products instead of log-sums, searchsorted instead of
     counting, direct convolution instead of FFT, loops for the neighbours) so that agreement
-    checks both.  Shares only the geometry, the tissue lookup and the scatterer hash.
+    checks both.  Shares only the geometry, the tissue lookup (:func:`grid_labels`), the scatterer
+    hash, and the per-line helpers of the new stages (support envelope, elevation side slices,
+    coupling), whose own tests check them.
     """
     origins, dirs, cosz = _world_lines(world_from_probe, probe)
     n_lines, n_samples = probe.n_lines, probe.n_samples
@@ -57,9 +66,12 @@ def render_frame_reference(
         return medium.tissue_labels_xyz(*_points(origins[j], dirs[j], dist))
 
     # Pass 1: undeformed tissue and the support under each line.
+    # (the medium's lookup, shared with the fast path: grid_labels is exact to a corner sample)
+    centres = np.asarray((np.arange(_undeformed_samples(probe)) + 0.5) * du, dtype=np.float64)
+    grid = grid_labels(medium, origins, dirs, gaps, centres)
     undeformed, support = [], np.zeros(n_lines)
     for j in range(n_lines):
-        lab = labels_along(j, gaps[j] + (np.arange(_undeformed_samples(probe)) + 0.5) * du)
+        lab = grid[j]
         undeformed.append(lab)
         support[j] = SUPPORT_DEPTH_M
         for k in range(n_support):
@@ -77,6 +89,8 @@ def render_frame_reference(
     echoes = np.zeros((n_lines, n_samples), dtype=np.complex64)
     specular = np.zeros((n_lines, n_samples), dtype=np.float32)
     speckles = np.zeros((n_lines, n_samples), dtype=np.complex64)
+    losses = np.zeros((n_lines, n_samples), dtype=np.float32)
+    scales = np.zeros((n_lines, n_samples), dtype=np.float32)
     coupled = np.zeros(n_lines, dtype=bool)
     indent = np.zeros(n_lines)
     gel = np.zeros(n_lines)
@@ -130,7 +144,9 @@ def render_frame_reference(
         above_t = np.concatenate([[1.0], np.cumprod(1.0 - refl)[:-1]])
         loss = above_t * 10.0 ** (-above_db / 20.0)
         specular[j] = rho * loss
-        echoes[j] = scat * (loss * (1.0 - refl) * SCATTER_AMPLITUDE * diffuse_norm)
+        losses[j] = loss
+        scales[j] = loss * (1.0 - refl) * SCATTER_AMPLITUDE * diffuse_norm
+        echoes[j] = scat * scales[j]
 
     # Incidence weighting of each line's first bone surface, then reverberation.
     first = np.full(n_lines, -1, dtype=np.intp)
@@ -148,10 +164,12 @@ def render_frame_reference(
     rows = side_slices(
         medium, world_from_probe, origins, dirs, gaps, raw_support, support, indent, gel, first, coupled, probe
     )
-    mix_side_slices(
-        echoes, specular, labels, speckles, first, weights.astype(np.float32), rows, tissues, probe,
-        (SCATTER_AMPLITUDE * diffuse_norm).astype(np.float32),
-    )
+    if rows is not None:
+        terms = side_terms(losses, scales, labels, first, rows, tissues, probe)
+        mix_side_slices(
+            echoes, specular, labels, speckles, first, weights.astype(np.float32), rows, terms, tissues,
+            (SCATTER_AMPLITUDE * diffuse_norm).astype(np.float32),
+        )
     coupling = line_coupling(medium, origins, dirs, gel, force_n, probe)
     k_min = math.ceil(_REVERB_MIN_DEPTH_M / du)
     for j in range(n_lines):
