@@ -5,7 +5,9 @@ Run from the repository root: ``python benchmarks/bench_us_emulator.py [--frames
 One thread (BLAS/OpenMP pinned before numpy is imported).  "before" is ``simrig/ultrasound.py`` at
 git revision ``--before`` (default: the last revision before the split into ``simrig/us/``),
 loaded from git into this process; it renders the same poses.  The paths are timed frame by frame
-in turn (A B A B ...), so a machine whose speed drifts (other processes, clock) slows them alike.
+in turn (A B A B ...), so a machine whose speed drifts (other processes, clock) slows them alike,
+and timed twice: CPU time of this process (what the frame costs, little changed by other
+processes on a shared machine) and wall time; frames/s is from the CPU time.
 "Labels" is the part of a frame spent in the medium's ``tissue_labels_xyz`` (the anatomy, not the
 emulator), measured on the "now" path.
 """
@@ -105,7 +107,8 @@ def main() -> None:
     print(f"subject seed {args.seed}; one thread; 256 scanlines x 512 samples; 5 N; poses stepped along L5..L1;")
     print("realism on: side lobes, elevation slices, session gain/TGC/dynamic range, dry gel, receiver noise")
     print()
-    head = f"{'case':<24} {'path':<26} {'frames':>6} {'ms/frame':>9} {'frames/s':>9} {'labels ms':>10}"
+    head = (f"{'case':<24} {'path':<26} {'frames':>6} {'CPU ms':>8} {'wall ms':>8} {'frames/s':>9} "
+            f"{'labels ms':>10}")
     print(head)
     print("-" * len(head))
     for name, base, orientation, kind in cases:
@@ -135,26 +138,29 @@ def main() -> None:
             render(0)
         counting.seconds = 0.0
         times: list[list[float]] = [[] for _ in paths]
+        walls: list[list[float]] = [[] for _ in paths]
         for k in range(n):
             for p, (_, render) in enumerate(paths):
-                t = time.perf_counter()
+                c, t = time.process_time(), time.perf_counter()
                 render(k)
-                times[p].append(time.perf_counter() - t)
-        labels_ms = counting.seconds / n * 1e3
+                times[p].append(time.process_time() - c)
+                walls[p].append(time.perf_counter() - t)
+        labels_ms = counting.seconds / n * 1e3  # wall time inside the anatomy's lookup
         for p, (path, _) in enumerate(paths):
-            med = statistics.median(times[p])
+            med, wall = statistics.median(times[p]), statistics.median(walls[p])
             lab = f"{labels_ms:>10.1f}" if p == 0 else f"{'':>10}"
-            print(f"{name if p == 0 else '':<24} {path:<26} {n:>6} {med * 1e3:>9.1f} {1.0 / med:>9.1f} {lab}")
+            print(f"{name if p == 0 else '':<24} {path:<26} {n:>6} {med * 1e3:>8.1f} {wall * 1e3:>8.1f} "
+                  f"{1.0 / med:>9.1f} {lab}")
         stride = max(n // max(args.reference_frames, 1), 1)
         ref_t = []
         for k in range(0, n, stride)[: max(args.reference_frames, 1)]:
-            t = time.perf_counter()
+            c = time.process_time()
             ref = render_frame_reference(patient, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
-            ref_t.append(time.perf_counter() - t)
+            ref_t.append(time.process_time() - c)
             fast = render_frame(patient, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
             diff = np.abs(fast.bmode.astype(int) - ref.bmode.astype(int))
         med = statistics.median(ref_t)
-        print(f"{'':<24} {'reference (per line)':<26} {len(ref_t):>6} {med * 1e3:>9.1f} {1.0 / med:>9.2f}")
+        print(f"{'':<24} {'reference (per line)':<26} {len(ref_t):>6} {med * 1e3:>8.1f} {'':>8} {1.0 / med:>9.2f}")
         print(f"{'':<24} agreement fast vs reference: mean |diff| {diff.mean():.3f} grey levels, max {diff.max()}, "
               f"{(diff > 2).mean() * 100:.3f} % of pixels differ by more than 2")
     print()

@@ -29,7 +29,6 @@ from simrig.patient import SUPPORT_DEPTH_M, Tissue
 from simrig.us._util import BoolArray, ComplexArray, Float32Array, FloatArray, _as_matrix, _checked_labels
 from simrig.us.beam import elevation_sigma_m
 from simrig.us.geometry import ProbeGeometry, _points
-from simrig.us.phantoms import Medium
 from simrig.us.tables import _tables
 
 #: Gauss-Hermite nodes (in sigmas) and weights of the side slices; the centre has the rest.
@@ -45,34 +44,50 @@ _DEPTH_STRIDE = 2
 _SOFT_DISPLAY_RATIO = 1540.0 / 1560.0
 
 
-def side_slice_bone_depths_m(
-    medium: Medium,
+def side_slice_points(
     world_from_probe: object,
     origins: FloatArray,
     dirs: FloatArray,
     gap_m: FloatArray,
-    support_m: FloatArray,
+    line_support_m: FloatArray,
     probe: ProbeGeometry,
-) -> FloatArray:
-    """Undeformed depth below the skin of the first bone in each side slice, ``(2, n_lines)``
-    (inf: none within the support depth).  ``support_m`` is the centre slice's own (raw)
-    bone depth per line, which sets the slice half-thickness used at that line."""
+) -> tuple[Float32Array, Float32Array, Float32Array]:
+    """Where the side slices are looked up: every ``_LINE_STRIDE``-th line (and the last), every
+    ``_DEPTH_STRIDE``-th undeformed sample to the support depth, offset ``+-sqrt(3) sigma`` across
+    the slice; flat ``(x, y, z)`` in the order :func:`side_slice_bone_depths_m` reads them.
+    ``line_support_m`` (per line: the depth of its first bone, or more) sets ``sigma``."""
     n_lines = origins.shape[0]
     du = probe.sample_spacing_m
-    coarse = np.unique(np.r_[np.arange(0, n_lines, _LINE_STRIDE), n_lines - 1])
+    coarse = _side_lines(n_lines)
     y_axis = _as_matrix(world_from_probe)[:3, 1]
-    n_support = round(SUPPORT_DEPTH_M / du)
-    centres = (np.arange(0, n_support, _DEPTH_STRIDE) + 0.5) * du  # a subset of the centre slice's
-    bones = np.array([t.is_bone for t in medium.tissues])
-    sigma = elevation_sigma_m(np.minimum(support_m[coarse], SUPPORT_DEPTH_M), probe)
+    centres = (np.arange(0, round(SUPPORT_DEPTH_M / du), _DEPTH_STRIDE) + 0.5) * du  # a subset of the centre's
+    sigma = elevation_sigma_m(np.minimum(line_support_m[coarse], SUPPORT_DEPTH_M), probe)
+    parts: list[list[Float32Array]] = [[], [], []]
+    for node in SIDE_NODES:
+        shifted = origins[coarse] + (node * sigma)[:, None] * y_axis[None, :]
+        for c, v in enumerate(_points(shifted, dirs[coarse], gap_m[coarse, None] + centres[None, :])):
+            parts[c].append(v.ravel())
+    x, y, z = (np.concatenate(p) for p in parts)
+    return x, y, z
+
+
+def _side_lines(n_lines: int) -> NDArray[np.intp]:
+    return np.unique(np.r_[np.arange(0, n_lines, _LINE_STRIDE), n_lines - 1])
+
+
+def side_slice_bone_depths_m(labels: NDArray[np.int8], n_lines: int, tissues: tuple[Tissue, ...],
+                             probe: ProbeGeometry) -> FloatArray:
+    """Undeformed depth below the skin of the first bone in each side slice, ``(2, n_lines)``
+    (inf: none within the support depth), from the labels at :func:`side_slice_points`."""
+    du = probe.sample_spacing_m
+    coarse = _side_lines(n_lines)
+    bones = np.array([t.is_bone for t in tissues])
+    lab = _checked_labels(np.asarray(labels), tissues, "medium.tissue_labels_xyz").reshape(2, coarse.size, -1)
     out = np.empty((2, n_lines))
     x_coarse = coarse.astype(np.float64)
     x_all = np.arange(n_lines, dtype=np.float64)
-    for j, node in enumerate(SIDE_NODES):
-        shifted = origins[coarse] + (node * sigma)[:, None] * y_axis[None, :]
-        pts = _points(shifted, dirs[coarse], gap_m[coarse, None] + centres[None, :])
-        lab = _checked_labels(medium.tissue_labels_xyz(*pts), medium.tissues, "medium.tissue_labels_xyz")
-        bone = bones[lab]
+    for j in range(2):
+        bone = bones[lab[j]]
         depth = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * (_DEPTH_STRIDE * du), np.inf)
         depth = np.maximum(depth, du)
         # Between two coarse lines with bone: linear; else the nearer coarse line's value.
@@ -85,11 +100,7 @@ def side_slice_bone_depths_m(
 
 
 def side_slices(
-    medium: Medium,
-    world_from_probe: object,
-    origins: FloatArray,
-    dirs: FloatArray,
-    gap_m: FloatArray,
+    side_depth_m: FloatArray | None,
     raw_support_m: FloatArray,
     support_m: FloatArray,
     indent_m: FloatArray,
@@ -100,11 +111,10 @@ def side_slices(
 ) -> NDArray[np.intp] | None:
     """Rows of the side slices' first bone (:func:`side_slice_rows`); None when the probe has
     no elevation thickness (``elevation_aperture_m`` 0: a plane, as before)."""
-    if probe.elevation_aperture_m <= 0.0:
+    if probe.elevation_aperture_m <= 0.0 or side_depth_m is None:
         return None
-    side = side_slice_bone_depths_m(medium, world_from_probe, origins, dirs, gap_m, raw_support_m, probe)
     bone_raw = np.where(raw_support_m < SUPPORT_DEPTH_M, raw_support_m, np.inf)
-    return side_slice_rows(side, first_bone, bone_raw, support_m, indent_m, gel_m, coupled, probe)
+    return side_slice_rows(side_depth_m, first_bone, bone_raw, support_m, indent_m, gel_m, coupled, probe)
 
 
 def side_slice_rows(

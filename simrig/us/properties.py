@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,7 @@ from simrig.us._util import (
     _lookup,
 )
 from simrig.us.coupling import coupling_amplitude
-from simrig.us.elevation import side_slices
+from simrig.us.elevation import side_slice_bone_depths_m, side_slice_points, side_slices
 from simrig.us.geometry import ProbeGeometry, _points, _sample_grid, _undeformed_samples, _world_lines
 from simrig.us.phantoms import Medium
 from simrig.us.speckle import _speckle
@@ -164,28 +165,33 @@ def _no_contact(probe: ProbeGeometry, gap_m: FloatArray) -> ScanlineProperties:
 
 
 def grid_labels(
-    medium: Medium, origins: FloatArray, dirs: FloatArray, gap_m: FloatArray, centres_m: FloatArray
-) -> LabelArray:
+    medium: Medium,
+    origins: FloatArray,
+    dirs: FloatArray,
+    gap_m: FloatArray,
+    centres_m: FloatArray,
+    extra: Callable[[LabelArray], tuple[Float32Array, Float32Array, Float32Array] | None] | None = None,
+) -> tuple[LabelArray, LabelArray | None]:
     """Tissue at ``origin + (gap + centre) * dir`` for every line and depth, ``(lines, depths)``.
 
-    Why: the medium's lookup is the largest single cost of a frame.  Looked up first on every
-    second line and depth; a 2 x 2 cell whose four corners agree is filled with that tissue,
-    the rest (cells on a boundary, the last odd line or depth) is looked up point by point.
-    Exact for any structure at least two samples thick and two lines wide (0.27 mm and 0.3 mm
-    with the default probe: thinner than any layer of the patient model); a quarter of the
-    lookups plus the boundaries, about 40 % in all.
+    Why: the medium's lookup is the largest single cost of a frame, and each call has a fixed
+    cost of its own (several ms for the patient).  Looked up first on every second line and
+    depth; a 2 x 2 cell whose four corners agree is filled with that tissue, the rest (cells on
+    a boundary, the last odd line or depth) is looked up point by point, in the same call as
+    the points ``extra`` asks for given the coarse labels (the elevation side slices), whose
+    labels come back second.  Exact for any structure at least two samples thick and two
+    lines wide (0.27 mm and 0.3 mm with the default probe), so but for a corner sample now and
+    then; about 40 % of the lookups.
     """
     n_lines, n_depths = origins.shape[0], centres_m.size
     ml, md = (n_lines + 1) // 2, (n_depths + 1) // 2
     li, di = np.arange(ml) * 2, np.arange(md) * 2
     coarse = medium.tissue_labels_xyz(*_points(origins[li], dirs[li], gap_m[li, None] + centres_m[None, di]))
-    coarse = np.asarray(coarse, dtype=np.int8)
-    out = np.empty((n_lines, n_depths), dtype=np.int8)
+    coarse = _checked_labels(np.asarray(coarse, dtype=np.int8), medium.tissues, "medium.tissue_labels_xyz")
     # Cells (i, j) span lines 2i..2i+1 and depths 2j..2j+1, with corners at coarse i..i+1, j..j+1.
     c00 = coarse[:-1, :-1]
     uniform = (c00 == coarse[1:, :-1]) & (c00 == coarse[:-1, 1:]) & (c00 == coarse[1:, 1:])
-    full = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)[:n_lines, :n_depths]
-    out[...] = full
+    out = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)[:n_lines, :n_depths].copy()
     todo = np.ones((ml, md), dtype=bool)
     todo[:-1, :-1] = ~uniform
     cell_l, cell_d = np.nonzero(todo)
@@ -193,12 +199,43 @@ def grid_labels(
     fd = (cell_d[:, None] * 2 + np.array([0, 1, 0, 1])[None, :]).ravel()
     keep = (fl < n_lines) & (fd < n_depths) & ~((fl % 2 == 0) & (fd % 2 == 0))
     fl, fd = fl[keep], fd[keep]
-    if fl.size:
-        dist = gap_m[fl] + centres_m[fd]
-        pts = _points(origins[fl], dirs[fl], dist[:, None])
-        found = medium.tissue_labels_xyz(pts[0][:, 0], pts[1][:, 0], pts[2][:, 0])
-        out[fl, fd] = np.asarray(found, dtype=np.int8)
-    return out
+    dist = gap_m[fl] + centres_m[fd]
+    x, y, z = (v[:, 0] for v in _points(origins[fl], dirs[fl], dist[:, None]))
+    more = None if extra is None else extra(coarse)
+    if more is not None:
+        x, y, z = (np.concatenate([a, b]) for a, b in zip((x, y, z), more, strict=True))
+    found = np.asarray(medium.tissue_labels_xyz(x, y, z), dtype=np.int8) if x.size else np.zeros(0, np.int8)
+    out[fl, fd] = found[: fl.size]
+    return out, (found[fl.size :] if more is not None else None)
+
+
+def coarse_support_m(coarse: LabelArray, tissues: tuple[Tissue, ...], n_lines: int, du: float) -> FloatArray:
+    """Per line, the depth of the first bone in a coarse grid (every 2nd line and depth), or the
+    support depth: what the side slices' thickness is taken at."""
+    bone = _is_bone(coarse[:, : round(SUPPORT_DEPTH_M / du) // 2], tissues)
+    depth = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * 2 * du, SUPPORT_DEPTH_M)
+    return np.asarray(np.repeat(depth, 2)[:n_lines], dtype=np.float64)
+
+
+def undeformed_labels(
+    medium: Medium, world_from_probe: object, origins: FloatArray, dirs: FloatArray, gap_m: FloatArray,
+    centres_m: FloatArray, probe: ProbeGeometry,
+) -> tuple[LabelArray, FloatArray | None]:
+    """:func:`grid_labels` with the elevation side slices' points: the undeformed tissue grid and
+    the side slices' first bone depths (None without elevation thickness)."""
+    du = probe.sample_spacing_m
+    n_lines = origins.shape[0]
+
+    def side(coarse: LabelArray) -> tuple[Float32Array, Float32Array, Float32Array] | None:
+        if probe.elevation_aperture_m <= 0.0:
+            return None
+        support = coarse_support_m(coarse, medium.tissues, n_lines, du)
+        return side_slice_points(world_from_probe, origins, dirs, gap_m, support, probe)
+
+    grid, side_labels = grid_labels(medium, origins, dirs, gap_m, centres_m, side)
+    if side_labels is None:
+        return grid, None
+    return grid, side_slice_bone_depths_m(side_labels, n_lines, medium.tissues, probe)
 
 
 def scanline_properties(
@@ -217,7 +254,8 @@ def scanline_properties(
     centres = np.asarray((np.arange(_undeformed_samples(probe)) + 0.5) * du, dtype=np.float64)
     n_support = round(SUPPORT_DEPTH_M / du)
     blocks = _line_blocks(n_lines)
-    grid = _checked_labels(grid_labels(medium, origins, dirs, gap, centres), medium.tissues, "medium.tissue_labels_xyz")
+    grid, side_depth = undeformed_labels(medium, world_from_probe, origins, dirs, gap, centres, probe)
+    grid = _checked_labels(grid, medium.tissues, "medium.tissue_labels_xyz")
     undeformed = [grid[sl] for sl in blocks]
     support = np.empty(n_lines)
     for sl, lab_s in zip(blocks, undeformed, strict=True):
@@ -269,9 +307,7 @@ def scanline_properties(
     labels[~coupled] = TissueId.AIR
     speckle[~coupled] = 0.0
     first = first_bone_index(labels, medium.tissues)
-    rows = side_slices(
-        medium, world_from_probe, origins, dirs, gap, raw_support, support, indent, gel, first, coupled, probe
-    )
+    rows = side_slices(side_depth, raw_support, support, indent, gel, first, coupled, probe)
     coupling = line_coupling(medium, origins, dirs, gel, force_n, probe)
     return ScanlineProperties(labels, speckle, coupled, gap, support, indent, gel, first, True, rows, coupling)
 

@@ -19,9 +19,9 @@ from simrig.us.properties import (
     ScanlineProperties,
     _no_contact,
     extra_push_m,
-    grid_labels,
     line_coupling,
     support_envelope_m,
+    undeformed_labels,
 )
 from simrig.us.render import Frame, _assemble
 from simrig.us.speckle import speckle_field
@@ -68,7 +68,7 @@ def render_frame_reference(
     # Pass 1: undeformed tissue and the support under each line.
     # (the medium's lookup, shared with the fast path: grid_labels is exact to a corner sample)
     centres = np.asarray((np.arange(_undeformed_samples(probe)) + 0.5) * du, dtype=np.float64)
-    grid = grid_labels(medium, origins, dirs, gaps, centres)
+    grid, side_depth = undeformed_labels(medium, world_from_probe, origins, dirs, gaps, centres, probe)
     undeformed, support = [], np.zeros(n_lines)
     for j in range(n_lines):
         lab = grid[j]
@@ -161,9 +161,7 @@ def render_frame_reference(
             specular[j, first[j]] *= weights[j]
         echoes[j] += specular[j]
     # Elevation side slices: the same functions as the fast path (elevation.py).
-    rows = side_slices(
-        medium, world_from_probe, origins, dirs, gaps, raw_support, support, indent, gel, first, coupled, probe
-    )
+    rows = side_slices(side_depth, raw_support, support, indent, gel, first, coupled, probe)
     if rows is not None:
         terms = side_terms(losses, scales, labels, first, rows, tissues, probe)
         mix_side_slices(

@@ -20,7 +20,7 @@ def test_grid_labels_match_the_direct_lookup_but_for_corner_samples() -> None:
             gap = (origins[:, 2] - patient.skin_z_m(origins[:, 0], origins[:, 1])) / cosz
             centres = (np.arange(_undeformed_samples(probe)) + 0.5) * probe.sample_spacing_m
             direct = patient.tissue_labels_xyz(*_points(origins, dirs, gap[:, None] + centres[None, :]))
-            coarse = grid_labels(patient, origins, dirs, gap, centres)
+            coarse, _ = grid_labels(patient, origins, dirs, gap, centres)
             assert coarse.shape == direct.shape
             assert np.mean(coarse != direct) < 1e-4  # a corner sample of a bone, now and then
             assert len(np.unique(direct)) >= 5  # the frame holds several tissues
