@@ -218,6 +218,14 @@ def population_markdown(n: int, first_seed: int = 0) -> str:
         f"--n {n} --out docs/population.md`). Models and sources: the docstrings of "
         "`simrig/anatomy/population.py`, `simrig/anatomy/vertebra.py` and `simrig/anatomy/tissues.py`.",
         "",
+        "Each subject carries, per vertebra (L5..T12), a spinous process with a thickened tip, laminae, "
+        "pars, pedicles, transverse processes and an oval body; per joint the facet joints (superior and "
+        "inferior articular processes with a cleft at the facet angle), the ligamentum flavum and the disc; "
+        "the canal with epidural fat, dura and CSF; the sacrum with four median-crest tubercles. Soft "
+        "tissue: skin, fat with septa, thoracolumbar fascia, multifidus and erector spinae with a septum, "
+        "supraspinous and interspinous ligaments. Tissue ids and acoustics: `simrig.anatomy.tissues`. "
+        "Every dimension of every vertebra is its own draw (see `simrig/anatomy/vertebra.py`).",
+        "",
         "| trait | mean | SD | min | 5 % | 95 % | max |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]

@@ -148,14 +148,18 @@ class SoftTissue:
         septum &= lateral
         _add(labels, septum, TissueId.MULTIFIDUS - TissueId.ERECTOR_SPINAE)
         if self._has_septa:
-            in_fat = np.less(depth, fat_bottom, out=below_fat)
-            in_fat &= np.greater_equal(depth, np.float32(p.skin_m))
-            to_septum = depth - self._gather("septum1_depth", rows)
+            # Only the samples (columns of a 2-D grid) that can be in the fat are looked at.
+            cols = _fat_columns(depth, np.float32(p.skin_m), fat_bottom)
+            d, lab = depth[..., cols], labels[..., cols]
+            septum1 = self._gather("septum1_depth", rows if rows.shape[-1] == 1 else rows[..., cols])
+            in_fat = np.less(d, fat_bottom)
+            in_fat &= np.greater_equal(d, np.float32(p.skin_m))
+            to_septum = d - septum1
             near = np.abs(to_septum) < np.float32(p.septum_half_m)
             to_septum -= np.float32(p.septum2_below_m)  # the deeper septum runs parallel to the first
             near |= np.abs(to_septum) < np.float32(p.septum_half_m)
             near &= in_fat
-            _add(labels, near, TissueId.FAT_SEPTUM - TissueId.FAT)
+            _add(lab, near, TissueId.FAT_SEPTUM - TissueId.FAT)
         # Supraspinous and interspinous ligaments: the midline strip below the fat, down to the flavum.
         near_mid = np.flatnonzero((adx < np.float32(p.ligament_half_width_m)).ravel())
         if near_mid.size:
@@ -169,6 +173,16 @@ class SoftTissue:
 def _add(labels: LabelArray, where: NDArray[np.bool_], step: int) -> None:
     """``labels[where] += step`` as int8 arithmetic."""
     labels += where.view(np.int8) * np.int8(step)
+
+
+def _fat_columns(depth: Float32Array, top: np.float32, bottom: np.float32) -> slice:
+    """The last-axis range of samples whose depth may lie in [top, bottom) (all of them for 1-D input)."""
+    if depth.ndim != 2 or depth.shape[0] < 2:
+        return slice(None)
+    shallow = depth.min(axis=0) < bottom
+    shallow &= depth.max(axis=0) >= top
+    hit = np.flatnonzero(shallow)
+    return slice(int(hit[0]), int(hit[-1]) + 1) if hit.size else slice(0, 0)
 
 
 def _reduced(y: Float32Array) -> Float32Array:
