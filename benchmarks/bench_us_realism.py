@@ -5,8 +5,9 @@ Real frames: PLUS's test data in ``../shared/data/real_us`` (a spine phantom, in
 lumbar spine).  Ours: transverse frames over spinous tips and gaps and paramedian-sagittal frames
 over the facets of a few subjects, each with its own session settings (gain, TGC, dynamic range,
 gel), with receiver noise, scan converted to square pixels as a scanner displays them.  Also
-printed: the same statistics for the emulator before this issue's realism work ("plain": no side
-lobes, no elevation, no anti-alias filter, fixed settings) so the change is visible in one run.
+printed: the same statistics for the emulator before this issue's work (``simrig/ultrasound.py`` at
+git revision 6388e70, loaded from git as in ``bench_us_emulator.py``) on the same poses, so the
+change is visible in one run.
 See :mod:`simrig.us.realism` for how each statistic is found (no labels used, real or ours).
 """
 
@@ -14,13 +15,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 
+from benchmarks.bench_us_emulator import BEFORE_REV, load_before
 from simrig.patient import Patient
 from simrig.ultrasound import (
     ProbeGeometry,
@@ -42,16 +44,9 @@ from simrig.us.realism import (
 DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real_us"
 
 
-def plain(probe: ProbeGeometry) -> ProbeGeometry:
-    """The emulator as it was before the realism work: an ideal beam, one plane, fixed settings."""
-    return replace(
-        probe, apodization_widening=1.0, side_lobe_energy_db=-300.0, side_lobe_sigma_m=0.0,
-        display_filter_samples=0.0, elevation_aperture_m=0.0, support_spread=0.0,
-    )
-
-
-def our_frames(subjects: int, realistic: bool) -> tuple[list[np.ndarray], float]:
-    """Scan-converted frames of ``subjects`` subjects (square pixels of the sample spacing)."""
+def our_frames(subjects: int, module: Any = None) -> tuple[list[np.ndarray], float]:
+    """Scan-converted frames of ``subjects`` subjects (square pixels of the sample spacing), by
+    the emulator now, or by ``module`` (the emulator before: its own probes, fixed settings)."""
     frames = []
     pixel_mm = 0.0
     for k in range(subjects):
@@ -60,14 +55,19 @@ def our_frames(subjects: int, realistic: bool) -> tuple[list[np.ndarray], float]
         for orientation, base in (("transverse", ProbeGeometry.linear()), ("paramedian_sagittal",
                                                                            ProbeGeometry.trapezoidal())):
             rng = np.random.default_rng(np.random.SeedSequence([100 + k, 0, 0x5E55]))
-            probe = draw_session_settings(base, rng) if realistic else plain(base)
+            probe: Any = draw_session_settings(base, rng)
+            render, convert = render_frame, scan_convert
+            if module is not None:
+                probe = module.ProbeGeometry.linear() if orientation == "transverse" else (
+                    module.ProbeGeometry.trapezoidal())
+                render, convert = module.render_frame, module.scan_convert
             pixel_mm = probe.sample_spacing_m * 1e3
             ys = [truth["spinous_y_m"][lvl] for lvl in ("L5", "L4", "L3", "L2")]
             ys += [g["y_m"] for g in truth["gaps"][1:4]] if orientation == "transverse" else []
             for y in ys:
                 pose = probe_pose(patient, y, orientation)
-                frame = render_frame(patient, pose, probe, force_n=5.0, noise_rng=np.random.default_rng(k))
-                frames.append(scan_convert(frame.bmode, probe))
+                frame = render(patient, pose, probe, force_n=5.0, noise_rng=np.random.default_rng(k))
+                frames.append(convert(frame.bmode, probe))
     return frames, pixel_mm
 
 
@@ -113,9 +113,12 @@ def main() -> None:
     columns: list[tuple[str, dict[str, float]]] = []
     for seq in load_real(args.real):
         columns.append((f"real: {seq.name}", measure(list(seq.frames), seq.spacing_mm)))
-    for realistic, name in ((True, "ours (realism on)"), (False, "ours (plain, before)")):
-        frames, pixel_mm = our_frames(args.subjects, realistic)
-        columns.append((name, measure(frames, (pixel_mm, pixel_mm))))
+    frames, pixel_mm = our_frames(args.subjects)
+    columns.append(("ours (now)", measure(frames, (pixel_mm, pixel_mm))))
+    before = load_before(BEFORE_REV)
+    if before is not None:
+        frames, pixel_mm = our_frames(args.subjects, before)
+        columns.append((f"ours (before, {BEFORE_REV})", measure(frames, (pixel_mm, pixel_mm))))
 
     print(f"CPU: {cpu_model()}")
     print(f"real data: {args.real}; ours: {args.subjects} subjects, transverse (tips, gaps) and paramedian-sagittal")

@@ -66,14 +66,18 @@ def _log_compress_in_place(env: Float32Array, probe: ProbeGeometry) -> NDArray[n
 
 
 
-def _electronic_noise(rng: np.random.Generator | None, shape: tuple[int, int], level: float) -> ComplexArray | None:
-    if rng is None or level <= 0.0:
+def _electronic_noise(
+    rng: np.random.Generator | None, shape: tuple[int, int], level: float | Float32Array
+) -> ComplexArray | None:
+    """Circular complex Gaussian noise of standard deviation ``level`` (a number, or one per
+    sample along the last axis)."""
+    if rng is None or np.all(np.asarray(level) <= 0.0):
         return None
     # Circular complex Gaussian by Box-Muller (exact, and about twice as fast as two ziggurat
     # draws here): radius sqrt(-2 ln u) at a uniform phase; per component variance level^2 / 2.
     u = rng.random((2, *shape), dtype=np.float32)
     radius = np.log1p(np.negative(u[0], out=u[0]), out=u[0])
-    radius *= np.float32(-level * level)  # (level / sqrt 2)^2 * -2 ln(1 - u)
+    radius *= np.negative(np.square(np.asarray(level, dtype=np.float32)))  # (level / sqrt 2)^2 * -2 ln(1 - u)
     np.sqrt(radius, out=radius)
     phase = u[1]
     phase *= np.float32(2.0 * math.pi)
@@ -89,15 +93,17 @@ def _electronic_noise(rng: np.random.Generator | None, shape: tuple[int, int], l
 
 
 
-def _add_electronic_noise(iq: ComplexArray, rng: np.random.Generator | None, level: float, coupled: BoolArray) -> None:
+def _add_electronic_noise(
+    iq: ComplexArray, rng: np.random.Generator | None, level: float | Float32Array, coupled: BoolArray
+) -> None:
     """``iq += _electronic_noise(rng, iq.shape, level)`` on the coupled lines, without the
     complex noise array: the same draws and arithmetic, added component by component."""
-    if rng is None or level <= 0.0:
+    if rng is None or np.all(np.asarray(level) <= 0.0):
         return
     shape = iq.shape
     u = rng.random((2, *shape), dtype=np.float32)
     radius = np.log1p(np.negative(u[0], out=u[0]), out=u[0])
-    radius *= np.float32(-level * level)
+    radius *= np.negative(np.square(np.asarray(level, dtype=np.float32)))
     np.sqrt(radius, out=radius)
     phase = u[1]
     phase *= np.float32(2.0 * math.pi)

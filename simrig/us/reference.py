@@ -185,8 +185,12 @@ def render_frame_reference(
         if not coupled[j]:
             echoes[j] = 0.0
 
+    # Receiver noise before the PSF (see render_frame), on the coupled lines.
+    axial, lateral, _, diffuse = _psf(probe)
+    noise = _electronic_noise(noise_rng, (n_lines, n_samples), (NOISE_LEVEL * diffuse).astype(np.float32))
+    if noise is not None:
+        echoes[coupled] += noise[coupled]
     # Point-spread function: axial per line, lateral as a direct sum over neighbours.
-    axial, lateral, _, _ = _psf(probe)
     kl = lateral.shape[1] // 2
     axial_out = np.array([np.convolve(echoes[j], axial, mode="same") for j in range(n_lines)])
     iq = np.zeros_like(axial_out)
@@ -194,12 +198,10 @@ def render_frame_reference(
         for k in range(-kl, kl + 1):
             if 0 <= j + k < n_lines:
                 iq[j] += lateral[:, k + kl] * axial_out[j + k]
-    noise = _electronic_noise(noise_rng, (n_lines, n_samples), NOISE_LEVEL)
     gain = time_gain(probe)
     bmode = np.zeros((n_lines, n_samples), dtype=np.uint8)
     for j in range(n_lines):
-        line = iq[j] if noise is None or not coupled[j] else iq[j] + noise[j]
-        bmode[j] = log_compress(np.abs(line).astype(np.float32) * gain, probe)
+        bmode[j] = log_compress(np.abs(iq[j]).astype(np.float32) * gain, probe)
     props = ScanlineProperties(
         labels, np.zeros((n_lines, n_samples), np.complex64), coupled, gaps, support, indent, gel, first, True
     )

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
 
-from simrig.us._util import _G, BoolArray, FloatArray, LabelArray, _as_matrix, _line_blocks
-from simrig.us.beam import apply_psf
+from simrig.us._util import _G, BoolArray, Float32Array, FloatArray, LabelArray, _as_matrix, _line_blocks, _read_only
+from simrig.us.beam import _psf, apply_psf
 from simrig.us.display import NOISE_LEVEL, _add_electronic_noise, _log_compress_in_place, _time_gain_cached, envelope
 from simrig.us.echo import echo_amplitudes
 from simrig.us.geometry import ProbeGeometry
@@ -82,6 +83,13 @@ def _transposed(lines: NDArray[_G]) -> NDArray[_G]:
 
 
 
+@lru_cache(maxsize=16)
+def noise_before_psf(probe: ProbeGeometry) -> Float32Array:
+    """Per-sample noise level before the PSF that is ``NOISE_LEVEL`` after it (the PSF's
+    diffuse normalisation, as for scatter)."""
+    return _read_only(np.asarray(NOISE_LEVEL * _psf(probe)[3], dtype=np.float32))
+
+
 def render_frame(
     medium: Medium,
     world_from_probe: object,
@@ -93,11 +101,16 @@ def render_frame(
     """A B-mode frame of ``medium`` seen from ``world_from_probe`` (4x4, patient frame).
 
     Deterministic: the speckle comes from the medium's seed, so the same pose and force give
-    the same bytes.  ``noise_rng`` adds receiver noise (one draw per frame) when given.
+    the same bytes.  ``noise_rng`` adds receiver noise (one draw per frame) when given.  The
+    scanner settings (gain, TGC, dynamic range) and the gel are fields of ``probe``: draw them
+    per session with :func:`simrig.us.display.draw_session_settings`.
     """
     props = scanline_properties(medium, world_from_probe, probe, force_n=force_n)
-    iq = apply_psf(echo_amplitudes(props, medium.tissues, probe), probe)
-    _add_electronic_noise(iq, noise_rng, NOISE_LEVEL, props.coupled)
+    echo = echo_amplitudes(props, medium.tissues, probe)
+    # Receiver noise passes the receive filters like the echo (band-limited, shared channels
+    # between neighbouring lines): added before the PSF, scaled to NOISE_LEVEL after it.
+    _add_electronic_noise(echo, noise_rng, noise_before_psf(probe), props.coupled)
+    iq = apply_psf(echo, probe)
     env = envelope(iq)
     env *= _time_gain_cached(probe)[None, :]
     return _assemble(medium, world_from_probe, probe, props, _log_compress_in_place(env, probe))
