@@ -5,7 +5,7 @@ by ping-pong from this driver process (operators may not read the wall clock, so
 
 * ``sonoflow``: the driver encodes an image and publishes it with ``SequencedPublisher`` on
   ``bench_echo/driver/image``; ``sonoflow run benchmarks/flows/echo.yaml`` runs a real node process
-  with ``operators.bench:Echo`` behind the launcher's embedded router; the driver subscribes to the
+  with ``tests.operators.bench:Echo`` behind the launcher's embedded router; the driver subscribes to the
   echo's output key, decodes with ``sonoflow.messages.decode`` (as a receiving operator would) and
   stamps the arrival with ``time.monotonic_ns`` in the subscriber callback. Each leg is a full
   operator-to-operator hop (encode, put, router, receive, decode), so RTT/2 is one hop.
@@ -21,7 +21,10 @@ by ping-pong from this driver process (operators may not read the wall clock, so
   sonoflow changed); ``node (fixed)`` is the same with the changes suggested below applied by
   monkeypatching (glibc malloc tuning, decode of a memoryview, no ``bytes()`` copy in put);
   ``sonoflow+malloc`` is an unmodified ``sonoflow run`` with only ``MALLOC_MMAP_THRESHOLD_`` and
-  ``MALLOC_TRIM_THRESHOLD_`` in its environment. ``--paths`` also offers ``node`` (untraced).
+  ``MALLOC_TRIM_THRESHOLD_`` in its environment; ``sonoflow sim`` is the same flow in sim time
+  (acknowledgements, BLOCK, the node's main thread instead of Zenoh's). ``sonoflow`` itself runs
+  the flow in wall time, as its file says: a driver outside the flow is a real-time source.
+  ``--paths`` also offers ``node`` (untraced).
 
 All paths are up at once and measured interleaved, so a neighbour's load on this shared machine
 hits all of them alike: at 30 Hz (a frame grabber; one image in flight) every 33 ms period holds one
@@ -64,6 +67,7 @@ import zenoh
 
 from sonoflow.launcher import runtime_file
 from sonoflow.messages import decode, encode, image_from_array, stamp_ns_of
+from sonoflow.protocol import status_key
 from sonoflow.transport import (
     SequencedPublisher,
     encoding_for,
@@ -71,7 +75,6 @@ from sonoflow.transport import (
     open_client,
     open_router,
     pack_attachment,
-    status_key,
     unpack_attachment,
 )
 
@@ -86,7 +89,7 @@ WARMUP = 20
 REPLY_TIMEOUT_S = 1.0
 B2B_BLOCK = 25
 NODE_PATHS = ("node", "node (traced)", "node (fixed)")
-LAUNCHED_PATHS = ("sonoflow", "sonoflow+malloc")
+LAUNCHED_PATHS = ("sonoflow", "sonoflow+malloc", "sonoflow sim")
 START_TIMEOUT_S = 60.0
 
 
@@ -501,11 +504,12 @@ def start_path(path: str, logdir: Path) -> Iterator[Started]:
     procs: list[subprocess.Popen[bytes]] = []
     started: Started | None = None
     try:
-        if path in ("sonoflow", "sonoflow+malloc"):
+        if path in LAUNCHED_PATHS:
             marker = runtime_file(NAMESPACE)
             log = logdir / f"{slug}.log"
             env = MALLOC_ENV if path == "sonoflow+malloc" else {}
-            launcher = _spawn([sys.executable, "-m", "sonoflow.cli", "run", str(FLOW)], log, env)
+            clock = ["--clock", "sim"] if path == "sonoflow sim" else []  # the flow file says wall
+            launcher = _spawn([sys.executable, "-m", "sonoflow.cli", "run", str(FLOW), *clock], log, env)
             procs.append(launcher)
             deadline = time.monotonic() + START_TIMEOUT_S
             while True:

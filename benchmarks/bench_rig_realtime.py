@@ -7,6 +7,10 @@ processes, so on 2 cores the rig keeps up while the slower of the two does; on o
 their sum does. Baseline in the same run: bare PyBullet stepping of the same robot (no controller,
 no contact), the 2.5-6x the facts quote for physics plus a Python controller.
 
+Then the same sweep as a flow in sim time at ``--rate max`` (the lockstep: consumers acknowledge,
+publishers wait, nothing is dropped), timed from its first recorded message to its last: the goal
+is at least 80 % of the compute-only 2-core figure.
+
 Then the live flow (``--no-live`` skips it): ``sonoflow run flows/rig_sweep.yaml``, where timers
 pace everything at 1x real time, with each process's CPU time sampled from /proc over the steady
 part of the sweep. A process using a fraction f of a core at 1x could run 1/f times faster; all of
@@ -26,13 +30,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from procfs import cmdline, cpu_ns, descendants
+from procfs import cmdline, cpu_model, cpu_ns, descendants
 
 from simrig.ops.robot_rig import RobotRig
 from simrig.ops.sweep_planner import SweepPlanner
 from simrig.ops.us_emulator import UsEmulator
 from sonoflow.harness import run_operator
 from sonoflow.host import OperatorHost
+from sonoflow.mcapio import read_recording
 from sonoflow.messages import stamp_ns_of
 
 TICK_NS = 10_000_000
@@ -76,6 +81,23 @@ def _live_cpu(window_s: float, record_args: list[str]) -> tuple[dict[str, float]
         if a is not None and b is not None:
             fractions[roles[pid]] = fractions.get(roles[pid], 0.0) + (b - a) / 1e9 / wall_s
     return fractions, wall_s
+
+
+def lockstep(length_mm: float, speed_mm_s: float, seed: int) -> tuple[float, float, float]:
+    """(sim s, wall s from first to last recorded message, wall s of the whole command) of the
+    sweep as a flow at ``--rate max``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Path(tmp) / "rig.mcap"
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "sonoflow.cli", "run", "flows/rig_sweep.yaml", "--rate", "max",
+                        "--seed", str(seed), "--set", f"planner.length_mm={length_mm}",
+                        "--set", f"planner.speed_mm_s={speed_mm_s}", "--record", str(rec)],
+                       cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        command_s = time.perf_counter() - t0
+        messages = list(read_recording(rec).messages())
+    stamps = [m.publish_time_ns for m in messages if m.key.endswith("/probe_pose")]
+    logs = [m.log_time_ns for m in messages]
+    return (max(stamps) - min(stamps)) / 1e9, (max(logs) - min(logs)) / 1e9, command_s
 
 
 def main() -> None:
@@ -141,6 +163,12 @@ def main() -> None:
           f"{sim_s / max(robot_s, emulator_s):12.2f}")
     print(f"{'whole rig, 1 core (sum)':<50} {planner_s + robot_s + emulator_s:8.2f} "
           f"{sim_s / (planner_s + robot_s + emulator_s):12.2f}")
+    flow_sim_s, flow_s, command_s = lockstep(args.length_mm, args.speed_mm_s, args.seed)
+    compute = sim_s / max(robot_s, emulator_s)
+    print(f"{'flow in sim time, --rate max, recorded (lockstep)':<50} {flow_s:8.2f} {flow_sim_s / flow_s:12.2f}"
+          f"   = {100 * flow_sim_s / flow_s / compute:.0f} % of the 2-core compute-only figure (goal 80 %)")
+    print(f"  (the whole command, start-up and shutdown included, took {command_s:.1f} s)")
+    print(f"CPU: {cpu_model()}")
     if args.no_live:
         return
     for record in (False, True):

@@ -69,6 +69,7 @@ from sonoflow.flow import load_flow
 from sonoflow.launcher import runtime_file
 from sonoflow.mcapio import DEFAULT_CHUNK_SIZE, MISSED_METADATA, read_recording
 from sonoflow.messages import Sample, array_from_image, encode, header, image_from_array, msgdef
+from sonoflow.protocol import status_key
 from sonoflow.transport import (
     ATTACHMENT,
     FLAG_END_OF_STREAM,
@@ -77,7 +78,6 @@ from sonoflow.transport import (
     open_client,
     open_router,
     pack_attachment,
-    status_key,
     unpack_attachment,
 )
 

@@ -34,3 +34,16 @@ def descendants(pid: int) -> list[int]:
     except OSError:
         pass
     return out
+
+
+def cpu_model() -> str:
+    """The CPU's model name, core count and current clock, printed beside every figure."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return os.uname().machine
+    lines = info.splitlines()
+    name = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), os.uname().machine)
+    mhz = [float(ln.split(":", 1)[1]) for ln in lines if ln.startswith("cpu MHz")]
+    clock = f", {sum(mhz) / len(mhz):.0f} MHz now" if mhz else ""
+    return f"{name}, {os.cpu_count()} cores{clock}"

@@ -47,10 +47,15 @@ class DemoSource(Operator):
     inputs = {"frame_tick": Tick, "sample_tick": Tick}
     outputs = {"image": Image, "signal": Sample}
 
+    def setup(self, ctx: Context) -> None:
+        self._t0_ns: int | None = None
+
     def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
         cfg = ctx.config
         stamp_ns = stamp_ns_of(msg) or 0
-        if stamp_ns >= cfg.duration_s * 1e9:
+        if self._t0_ns is None:  # the first tick: 0 in sim time, now in wall time
+            self._t0_ns = stamp_ns
+        if stamp_ns - self._t0_ns >= cfg.duration_s * 1e9:
             ctx.finish()
             return
         if port == "frame_tick":

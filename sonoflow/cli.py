@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import logging
 import signal
@@ -29,15 +30,21 @@ def _flow_args(p: argparse.ArgumentParser) -> None:
 def _load(args: argparse.Namespace) -> Any:
     from sonoflow.flow import load_flow
 
-    return load_flow(args.flow, seed=args.seed, overrides=args.overrides)
+    return load_flow(args.flow, seed=args.seed, overrides=args.overrides, clock=getattr(args, "clock", None))
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from sonoflow.launcher import Launcher
+    from sonoflow.timers import parse_rate
 
+    try:
+        parse_rate(args.rate)
+    except ValueError as exc:
+        raise SonoflowError(str(exc)) from exc
     flow = _load(args)
     record = args.record or (flow.record.path if flow.record and not args.no_record else None)
-    seed_args = ["--seed", str(flow.seed)] + [a for o in args.overrides for a in ("--set", o)]
+    seed_args = ["--seed", str(flow.seed), "--clock", flow.clock, "--rate", args.rate]
+    seed_args += [a for o in args.overrides for a in ("--set", o)]
     launcher = Launcher(
         flow, flow_path=args.flow, seed_args=seed_args, record_path=record,
         duration_s=args.duration if args.duration is not None else flow.duration_s,
@@ -90,9 +97,9 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from sonoflow.replay import format_comparisons, replay
+    from sonoflow.replay import flow_of_recording, format_comparisons, replay
 
-    flow = _load(args)
+    flow = flow_of_recording(args.recording, flow_path=args.flow, seed=args.seed, overrides=args.overrides)
     through = [t for t in args.through.split(",") if t]
     t0 = time.perf_counter()
     result = replay(args.recording, flow, through, out_path=args.out, compare=args.compare)
@@ -275,16 +282,6 @@ def cmd_compose(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_simulate_frame(args: argparse.Namespace) -> int:
-    from simrig.render_cli import render_to_png
-
-    orientation = "paramedian_sagittal" if args.orientation == "sagittal" else args.orientation
-    render_to_png(args.seed, args.position_mm, orientation, args.force_n, Path(args.out),
-                  Path(args.mask_out) if args.mask_out else None)
-    print(f"wrote {args.out}" + (f" and {args.mask_out}" if args.mask_out else ""))
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sonoflow", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -296,6 +293,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--connect", metavar="ENDPOINT", help="join this Zenoh router instead of embedding one")
     p.add_argument("--grace", type=float, default=5.0, metavar="S", help="grace period of each stop step")
+    p.add_argument("--clock", choices=["sim", "wall"],
+                   help="override the flow's clock (default: sim, or wall when an operator reads a device)")
+    p.add_argument("--rate", default="1", metavar="R|max",
+                   help="sim time: run at most R times real time, or as fast as the operators go (max)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("check", help="validate a flow without running it")
@@ -320,9 +321,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="run operators on a recording's inputs, lock-step")
     p.add_argument("recording")
-    p.add_argument("--flow", required=True)
-    p.add_argument("--seed", type=int)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="OP.KEY=VALUE")
+    p.add_argument("--flow", help="flow file (default: the flow the recording carries)")
+    p.add_argument("--seed", type=int, help="default: the recorded seed")
+    p.add_argument("--set", dest="overrides", action="append", default=None, metavar="OP.KEY=VALUE",
+                   help="default: the recorded overrides")
     p.add_argument("--through", required=True, metavar="OP[,OP...]")
     p.add_argument("--out", metavar="NEW.mcap")
     p.add_argument("--compare", action="store_true", help="exit 1 unless outputs equal the recorded ones")
@@ -352,16 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="PATH")
     p.set_defaults(func=cmd_compose)
 
-    p = sub.add_parser("simulate", help="simulated rig utilities")
-    simsub = p.add_subparsers(dest="what", required=True)
-    f = simsub.add_parser("frame", help="render one emulated ultrasound frame")
-    f.add_argument("--seed", type=int, required=True)
-    f.add_argument("--position-mm", type=float, required=True)
-    f.add_argument("--orientation", choices=["transverse", "sagittal"], default="transverse")
-    f.add_argument("--force-n", type=float, default=10.0)
-    f.add_argument("--out", required=True)
-    f.add_argument("--mask-out")
-    f.set_defaults(func=cmd_simulate_frame)
+    for entry in importlib.metadata.entry_points(group="sonoflow.commands"):
+        entry.load()(sub)  # e.g. simrig's ``simulate``: commands of packages built on the runtime
     return parser
 
 

@@ -41,7 +41,8 @@ from ruamel.yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from sonoflow.errors import FlowError, MessageError
 from sonoflow.messages import Tick, msgtype_of
-from sonoflow.operator import Operator
+from sonoflow.operator import NoConfig, Operator, Source
+from sonoflow.timers import Clock
 
 __all__ = [
     "Flow",
@@ -116,6 +117,17 @@ class OperatorSpec:
     start_timeout_s: float
     line: int
 
+    @property
+    def reads_device(self) -> bool:
+        """A ``Source``: fed from outside the flow, so replay starts downstream of it."""
+        return issubclass(self.cls, Source)
+
+    @property
+    def is_origin(self) -> bool:
+        """Fed by no data input (a device source or a timer-driven generator): where streams start,
+        and what a stop asks first."""
+        return all(i.kind == "timer" for i in self.inputs.values())
+
 
 @dataclass(frozen=True)
 class RecordSpec:
@@ -134,6 +146,14 @@ class Flow:
     record: RecordSpec | None
     path: Path | None
     text: str
+    clock: Clock = "sim"
+    """``sim`` (virtual time, lossless, the default without a device source) or ``wall``."""
+    overrides: tuple[str, ...] = ()
+    """The ``--set`` overrides applied, as given (recorded beside the flow text)."""
+
+    def consumers_of(self, key: str) -> dict[str, int]:
+        """Operator id -> queue size of every input of the flow wired to ``key``."""
+        return {op.id: i.queue_size for op in self.operators.values() for i in op.inputs.values() if i.key == key}
 
     def output_types(self) -> dict[str, str]:
         """Zenoh key -> message type of every output in the flow (what the recorder subscribes)."""
@@ -321,6 +341,7 @@ class _FlowModel(BaseModel):
     seed: StrictInt = Field(0, ge=0)
     namespace: Key | None = None
     duration_s: StrictFloat | None = Field(None, gt=0)
+    clock: Literal["sim", "wall"] | None = None
     operators: list[Any] = Field(min_length=1)
     record: _RecordModel | None = None
 
@@ -745,8 +766,15 @@ def load_flow(
     *,
     seed: int | None = None,
     overrides: Sequence[str] = (),
+    clock: Clock | None = None,
+    only: str | None = None,
 ) -> Flow:
-    """Read and check a flow file; messages name ``path`` as given (relative stays relative)."""
+    """Read and check a flow file; messages name ``path`` as given (relative stays relative).
+
+    ``clock`` overrides the flow's ``clock:`` (which defaults to ``wall`` when an operator reads a
+    device, else ``sim``). ``only`` (with ``clock``) imports and checks that one operator alone: a
+    node's view, so a process loads its own operator's dependencies and no one else's. The others
+    keep their wiring (keys, queue sizes, restart policy) but not their classes, configs or outputs."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -754,7 +782,8 @@ def load_flow(
         raise FlowError(f"{path}: cannot read flow file: {exc.strerror or exc}") from exc
     except UnicodeDecodeError as exc:
         raise FlowError(f"{path}: flow file is not UTF-8: {exc}") from exc
-    return _build(text, source=str(path), path=path, seed=seed, overrides=overrides)
+    return _build(text, source=str(path), path=path, seed=seed, overrides=overrides, clock=clock,
+                  only=only if clock is not None else None)
 
 
 def parse_flow(
@@ -763,9 +792,10 @@ def parse_flow(
     source: str = "<string>",
     seed: int | None = None,
     overrides: Sequence[str] = (),
+    clock: Clock | None = None,
 ) -> Flow:
     """Check a flow given as text (tests, recordings that carry their flow)."""
-    return _build(text, source=source, path=None, seed=seed, overrides=overrides)
+    return _build(text, source=source, path=None, seed=seed, overrides=overrides, clock=clock)
 
 
 def _build(
@@ -775,6 +805,8 @@ def _build(
     path: Path | None,
     seed: int | None,
     overrides: Sequence[str],
+    clock: Clock | None = None,
+    only: str | None = None,
 ) -> Flow:
     problems = _Problems(source)
     root = _read_yaml(text, problems)
@@ -835,8 +867,12 @@ def _build(
     in_types: dict[str, dict[str, str]] = {}
     out_types: dict[str, dict[str, str]] = {}
     configs: dict[str, tuple[BaseModel, dict[str, Any]]] = {}
+    unloaded: dict[str, _OperatorModel] = {}
     for index, model in models.items():
         op_loc: Loc = ("operators", index)
+        if only is not None and model.id != only:
+            unloaded[model.id] = model
+            continue
         cls, why = _load_class(model.use)
         if cls is None:
             problems.at((*op_loc, "use"), why)
@@ -932,12 +968,16 @@ def _build(
                 line=line,
                 col=col,
                 report=lambda msg, _loc=loc, _where=where: problems.at(_loc, msg, point=_where),
+                unloaded={op: (m.outputs, namespace) for op, m in unloaded.items()},
             )
             if spec is not None:
                 specs[port] = spec
                 if spec.kind == "key" and spec.key is not None:
                     external_keys.append(spec.key)
         input_specs[model.id] = {p: specs[p] for p in ins if p in specs}
+    for op_id, model in unloaded.items():
+        input_specs[op_id] = {port: _wiring_only(port, wiring, namespace, output_keys, unloaded)
+                              for port, wiring in model.inputs.items()}
 
     record = _resolve_record(
         record_model,
@@ -946,12 +986,17 @@ def _build(
         output_keys=output_keys,
         external_keys=external_keys,
         problems=problems,
+        lenient=only is not None,
     )
     problems.raise_if_any()
     assert top is not None  # no problems means the top level validated
 
     operators: dict[str, OperatorSpec] = {}
     for index, model in models.items():
+        if model.id in unloaded:
+            line = _locate(root, ("operators", index))[0]
+            operators[model.id] = _unloaded_spec(model, input_specs[model.id], line=line)
+            continue
         config, raw_config = configs[model.id]
         outs = out_types[model.id]
         operators[model.id] = OperatorSpec(
@@ -970,6 +1015,7 @@ def _build(
             start_timeout_s=float(model.start_timeout_s),
             line=_locate(root, ("operators", index))[0],
         )
+    device = any(spec.reads_device for spec in operators.values())
     return Flow(
         name=top.flow,
         seed=flow_seed,
@@ -979,6 +1025,8 @@ def _build(
         record=record,
         path=path,
         text=text,
+        clock=clock or top.clock or ("wall" if device else "sim"),
+        overrides=tuple(overrides),
     )
 
 
@@ -1000,8 +1048,10 @@ def _resolve_input(
     line: int,
     col: int,
     report: Any,
+    unloaded: Mapping[str, tuple[Mapping[str, str], str]] | None = None,
 ) -> InputSpec | None:
-    """One input's spec, or None after reporting why it cannot be wired."""
+    """One input's spec, or None after reporting why it cannot be wired. ``unloaded`` names the
+    producers whose classes were not imported (pinned outputs, namespace): trusted as wired."""
 
     def spec(
         kind: Literal["operator", "timer", "key"],
@@ -1056,6 +1106,10 @@ def _resolve_input(
     if op_id not in known_ids:
         report(f"no operator {op_id!r} for source {source!r}" + _suggest(op_id, known_ids))
         return None
+    if unloaded and op_id in unloaded:
+        pinned, namespace = unloaded[op_id]
+        key = pinned.get(output) or f"{namespace}/{op_id}/{output}"
+        return spec("operator", source, key=key, operator=op_id, output=output)
     if op_id not in classes or op_id not in output_keys:
         return None  # that operator is already reported broken; do not pile on
     outs = out_types[op_id]
@@ -1072,6 +1126,38 @@ def _resolve_input(
     return spec("operator", source, key=output_keys[op_id][output], operator=op_id, output=output)
 
 
+def _wiring_only(
+    port: str,
+    wiring: _InputModel,
+    namespace: str,
+    output_keys: Mapping[str, Mapping[str, str]],
+    unloaded: Mapping[str, _OperatorModel],
+) -> InputSpec:
+    """An input of an operator whose class was not imported: its key and queue, no type."""
+    source = wiring.source or ""
+    kind: Literal["operator", "timer", "key"] = "key" if wiring.key is not None else (
+        "timer" if source.startswith("timer/") else "operator")
+    op_id, _, output = source.partition("/")
+    key: str | None = wiring.key
+    if kind == "operator":
+        pinned = unloaded[op_id].outputs if op_id in unloaded else {}
+        key = output_keys.get(op_id, {}).get(output) or pinned.get(output) or f"{namespace}/{op_id}/{output}"
+    return InputSpec(port=port, kind=kind, source=source or (wiring.key or ""), key=key,
+                     operator=op_id if kind == "operator" else None, output=output if kind == "operator" else None,
+                     period_ns=parse_timer(source) if kind == "timer" else None, msgtype="",
+                     queue_size=wiring.queue_size, ordered=wiring.ordered)
+
+
+def _unloaded_spec(model: _OperatorModel, inputs: dict[str, InputSpec], *, line: int) -> OperatorSpec:
+    return OperatorSpec(
+        id=model.id, use=model.use, cls=Operator, config=NoConfig(), raw_config=dict(model.config),
+        inputs=inputs, outputs={},
+        restart=RestartPolicy(policy=model.restart.policy, max_restarts=model.restart.max,
+                              backoff_s=float(model.restart.backoff_s)),
+        start_timeout_s=float(model.start_timeout_s), line=line,
+    )
+
+
 def _resolve_record(
     model: _RecordModel | None,
     *,
@@ -1080,7 +1166,9 @@ def _resolve_record(
     output_keys: Mapping[str, Mapping[str, str]],
     external_keys: Sequence[str],
     problems: _Problems,
+    lenient: bool = False,
 ) -> RecordSpec | None:
+    """``lenient``: skip keys that cannot be resolved (a node's view, which knows only its own outputs)."""
     if model is None:
         return None
     path = model.path
@@ -1104,6 +1192,8 @@ def _resolve_record(
         resolved: list[str] = []
         for index, item in enumerate(model.keys):
             key = item if item in all_keys else refs.get(item)
+            if key is None and lenient:
+                continue
             if key is None:
                 problems.at(
                     ("record", "keys", index),

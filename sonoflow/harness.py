@@ -15,13 +15,9 @@ from typing import Any
 from pydantic import BaseModel
 
 from sonoflow.host import OperatorHost, Output, SourceRunner
-from sonoflow.messages import Tick, header, stamp_ns_of
+from sonoflow.messages import stamp_ns_of
 from sonoflow.operator import Operator
-
-
-def tick(index: int, period_ns: int) -> Any:
-    """The Tick a timer of ``period_ns`` fires at its ``index``-th period (stamp = index * period)."""
-    return Tick(header=header(index * period_ns, "timer"), index=index)
+from sonoflow.timers import tick
 
 
 def timer_ticks(port: str, period_ns: int, until_ns: int | None) -> Iterator[tuple[int, int, str, Any]]:

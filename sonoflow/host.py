@@ -11,13 +11,16 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel
 
 from sonoflow.errors import OperatorError
 from sonoflow.messages import msgtype_of, stamp_ns_of
 from sonoflow.operator import Context, Emitted, Operator, Source, derive_rng
+
+if TYPE_CHECKING:
+    from sonoflow.flow import OperatorSpec
 
 Output = tuple[str, Any]
 
@@ -39,6 +42,13 @@ class StampMerge:
         self._watermark_ns: dict[str, int] = {p: -1 for p in ordered}
         self._ended: set[str] = set()
         self._bypass: deque[tuple[str, Any]] = deque()
+        self.released = dict.fromkeys(ports, 0)
+        """How many messages of each port the merge has let through (what a consumer acknowledges)."""
+
+    def pending(self, port: str) -> int:
+        """Messages of ``port`` waiting in the merge."""
+        queue = self._queues.get(port)
+        return len(queue) if queue is not None else sum(1 for p, _ in self._bypass if p == port)
 
     def push(self, port: str, stamp_ns: int | None, item: Any) -> None:
         if port in self._ended:
@@ -64,7 +74,9 @@ class StampMerge:
     def pop_ready(self) -> Iterator[tuple[str, Any]]:
         while True:
             while self._bypass:
-                yield self._bypass.popleft()
+                item = self._bypass.popleft()
+                self.released[item[0]] += 1
+                yield item
             heads = [(q[0][0], self._rank[p], p) for p, q in self._queues.items() if q]
             if not heads:
                 return
@@ -74,6 +86,7 @@ class StampMerge:
                     continue
                 if self._watermark_ns[other] < stamp_ns:
                     return
+            self.released[port] += 1
             yield port, self._queues[port].popleft()[1]
 
 
@@ -121,10 +134,24 @@ class OperatorHost:
         self.operator.setup(self.ctx)
 
     @property
+    def data_ended(self) -> bool:
+        """Every data input ended (False for an operator fed by timers alone)."""
+        return bool(self._data_inputs) and self._merge.ended(self._data_inputs)
+
+    @property
+    def last_data_ns(self) -> int:
+        """The latest stamp seen on a data input (-1 before any): timers tick up to it at the end."""
+        return self._last_data_ns
+
+    @property
+    def merge(self) -> StampMerge:
+        return self._merge
+
+    @property
     def finished(self) -> bool:
         """True once the operator said so, or once every data input ended (timers never end, so
         an operator fed by timers alone must say so itself)."""
-        return self.ctx.finished or (bool(self._data_inputs) and self._merge.ended(self._data_inputs))
+        return self.ctx.finished or self.data_ended
 
     def push(self, port: str, msg: Any) -> list[Output]:
         """Queue one message and run the operator on everything the merge now releases."""
@@ -249,3 +276,17 @@ class SourceRunner:
         if self._thread.ident is not None:
             self._thread.join(timeout_s)
         return not self._thread.is_alive()
+
+
+def host_for(spec: OperatorSpec, *, seed: int, log: logging.Logger | None = None) -> OperatorHost:
+    """The host of one operator of a flow, wired as the flow says (live, replay and tests alike)."""
+    return OperatorHost(
+        spec.cls,
+        operator_id=spec.id,
+        config=spec.config,
+        seed=seed,
+        wired_inputs=list(spec.inputs),
+        unordered_inputs=[p for p, i in spec.inputs.items() if not i.ordered],
+        timer_inputs=[p for p, i in spec.inputs.items() if i.kind == "timer"],
+        log=log,
+    )

@@ -27,15 +27,8 @@ import zenoh
 
 from sonoflow.flow import Flow, OperatorSpec
 from sonoflow.node import TRACEBACK_BEGIN, TRACEBACK_END
-from sonoflow.transport import (
-    RECORDER_ID,
-    alive_key,
-    control_key,
-    free_loopback_endpoint,
-    open_client,
-    open_router,
-    status_key,
-)
+from sonoflow.protocol import RECORDER_ID, Control, Status, alive_key, control_key, status_key
+from sonoflow.transport import free_loopback_endpoint, open_client, open_router
 
 
 def runtime_file(namespace: str) -> Path:
@@ -67,23 +60,22 @@ class Child:
 class StatusBoard:
     """Latest status per operator from their status keys, plus rates computed here."""
 
-    latest: dict[str, dict[str, Any]] = field(default_factory=dict)
+    latest: dict[str, Status] = field(default_factory=dict)
     rate_hz: dict[str, tuple[float, float]] = field(default_factory=dict)
     """Messages per second in and out, over the last status period or so."""
     _prev: dict[str, tuple[float, int, int]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_status(self, sample: zenoh.Sample) -> None:
-        try:
-            status = json.loads(sample.payload.to_bytes())
-        except ValueError:
+        status = Status.decode(sample.payload.to_bytes())
+        if status is None:
             return
         now = time.monotonic()
-        op = str(status.get("id"))
+        op = status.id
         with self.lock:
             self.latest[op] = status
             prev = self._prev.get(op)
-            n_in, n_out = int(status.get("in", 0)), int(status.get("out", 0))
+            n_in, n_out = status.received, status.emitted
             if prev is not None and now - prev[0] >= 0.4:
                 dt = now - prev[0]
                 self.rate_hz[op] = (max(0.0, (n_in - prev[1]) / dt), max(0.0, (n_out - prev[2]) / dt))
@@ -161,6 +153,8 @@ class Launcher:
         argv = list(child.argv)
         if child.instance:
             argv += ["--instance", str(child.instance), "--no-wait"]
+            for key in self._ended_keys():
+                argv += ["--ended", key]
         child.proc = subprocess.Popen(
             argv,
             stdout=subprocess.PIPE,
@@ -198,6 +192,11 @@ class Launcher:
                 block = None
                 continue
             self.console.line(f"[{child.id}] {text}")
+
+    def _ended_keys(self) -> list[str]:
+        """Output keys of the operators that have finished: a late subscriber ends those inputs."""
+        return [out.key for c in self.children.values() if c.outcome == "done" and c.spec is not None
+                for out in c.spec.outputs.values()]
 
     def _base_argv(self, module: str) -> list[str]:
         return [sys.executable, "-m", module, self.flow_path, "--connect", self.endpoint,
@@ -244,25 +243,25 @@ class Launcher:
                 id=RECORDER_ID, spec=None,
                 argv=[*self._base_argv("sonoflow.recorder"), "--out", self.record_path],
             )
-            self._spawn(self.recorder)
-            if not self._wait_ready([self.recorder], 30.0):
-                self.console.line(f"recorder did not start: {self.recorder.outcome}")
-                return 1
+            self._spawn(self.recorder)  # starts beside the operators; the start signal waits for all
+        recorder_flag = ["--recorder"] if self.recorder else []
         for spec in self.flow.operators.values():
-            child = Child(id=spec.id, spec=spec, argv=[*self._base_argv("sonoflow.node"), "--operator", spec.id])
+            child = Child(id=spec.id, spec=spec,
+                          argv=[*self._base_argv("sonoflow.node"), "--operator", spec.id, *recorder_flag])
             self.children[spec.id] = child
             self._spawn(child)
         stop_phase = 0
         stop_since = 0.0
-        if self._wait_ready(list(self.children.values()), None):
-            session.put(control_key(ns, "start"), b"start")
+        everyone = [*([self.recorder] if self.recorder else []), *self.children.values()]
+        if self._wait_ready(everyone, None):
+            session.put(control_key(ns, "start"), Control.START.encode())
         elif self.interrupts:  # interrupted while starting: nothing ran, so everyone may stop at once
             self.stop_reason = "interrupted"
             self.console.line("stopping flow: interrupted before it started")
             stop_phase, stop_since = 2, time.monotonic()
             for c in self.children.values():
                 if c.running:
-                    session.put(control_key(ns, c.id), b"stop")
+                    session.put(control_key(ns, c.id), Control.STOP.encode())
         else:
             self.failed = True
             self._stop_everything()
@@ -286,13 +285,13 @@ class Launcher:
                 stop_phase, stop_since = 1, now
                 for c in self.children.values():
                     c.restart_at = None
-                    if self._is_source(c) and c.running:
-                        session.put(control_key(ns, c.id), b"stop")
+                    if c.spec is not None and c.spec.is_origin and c.running:
+                        session.put(control_key(ns, c.id), Control.STOP.encode())
             elif stop_phase == 1 and (now - stop_since > self.grace_s or self.interrupts > 1):
                 stop_phase, stop_since = 2, now
                 for c in self.children.values():
                     if c.running:
-                        session.put(control_key(ns, c.id), b"stop")
+                        session.put(control_key(ns, c.id), Control.STOP.encode())
             elif stop_phase == 2 and (now - stop_since > self.grace_s or self.interrupts > 1):
                 stop_phase, stop_since = 3, now
                 self._signal_all(signal.SIGTERM)
@@ -303,12 +302,11 @@ class Launcher:
             time.sleep(0.05)
         self._stop_recorder(session)
         self._show_status(force=True)
+        summary = self.drop_summary()
+        if summary:
+            self.console.line(summary)
         ok = all(c.outcome == "done" for c in self.children.values())
         return 0 if ok and not self.failed else 1
-
-    def _is_source(self, child: Child) -> bool:
-        assert child.spec is not None
-        return all(i.kind == "timer" for i in child.spec.inputs.values())
 
     def _wait_ready(self, children: list[Child], timeout_s: float | None) -> bool:
         """Wait for each child's liveliness token within its start deadline; a child that exits fails."""
@@ -402,7 +400,7 @@ class Launcher:
         rec = self.recorder
         if rec is None or rec.proc is None:
             return
-        session.put(control_key(self.flow.namespace, RECORDER_ID), b"stop")
+        session.put(control_key(self.flow.namespace, RECORDER_ID), Control.STOP.encode())
         try:
             rec.proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
@@ -434,23 +432,37 @@ class Launcher:
             latest = dict(self.board.latest)
             rates = dict(self.board.rate_hz)
         for c in [*self.children.values(), *([self.recorder] if self.recorder else [])]:
-            st = latest.get(c.id, {})
-            state = c.outcome or (st.get("state") if c.running else c.state) or c.state
+            st = latest.get(c.id) or Status(id=c.id, state=c.state)
+            state = c.outcome or (st.state if c.running else c.state) or c.state
             extra = []
-            if st.get("missed"):
-                extra.append(f"missed {st['missed']}")
-            if st.get("dropped"):
-                extra.append(f"dropped {st['dropped']}")
-            if st.get("undecodable"):
-                extra.append(f"undecodable {sum(st['undecodable'].values())}")
+            if st.missed:
+                extra.append(f"missed {st.missed}")
+            if st.dropped:
+                extra.append(f"dropped {st.dropped}")
+            if st.undecodable:
+                extra.append(f"undecodable {sum(st.undecodable.values())}")
             if c.restarts:
                 extra.append(f"restarts {c.restarts}")
+            if st.waiting_for and c.running:
+                extra.append(f"waits for {st.waiting_for}")
             rate_in, rate_out = rates.get(c.id, (0.0, 0.0))
             lines.append(
-                f"  {c.id:<14} {state:<24} in {st.get('in', 0):>8} ({rate_in:7.1f}/s)"
-                f"  out {st.get('out', 0):>8} ({rate_out:7.1f}/s)  {'  '.join(extra)}".rstrip()
+                f"  {c.id:<14} {state:<24} in {st.received:>8} ({rate_in:7.1f}/s)"
+                f"  out {st.emitted:>8} ({rate_out:7.1f}/s)  {'  '.join(extra)}".rstrip()
             )
         return lines
+
+    def drop_summary(self) -> str | None:
+        """One warning for the end of a run: what the flow dropped, per operator and key."""
+        with self.board.lock:
+            drops = {(op, key): n for op, st in self.board.latest.items() for key, n in st.dropped_by_key.items()}
+            missed = {op: st.missed for op, st in self.board.latest.items() if st.missed}
+        if not drops and not missed:
+            return None
+        parts = [f"{op} dropped {n} on {key}" for (op, key), n in sorted(drops.items())]
+        parts += [f"{op} missed {n} in transport" for op, n in sorted(missed.items())]
+        return ("warning: this run lost messages (a real-time system under load; the recording's "
+                "sonoflow.dropped metadata has them): " + "; ".join(parts))
 
     def _show_status(self, *, force: bool = False) -> None:
         self.console.status(self.status_lines(), force=force)

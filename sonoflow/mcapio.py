@@ -47,6 +47,16 @@ __all__ = [
 
 MAGIC = b"\x89MCAP0\r\n"
 MISSED_METADATA = "sonoflow.missed"
+FLOW_METADATA = "sonoflow.flow"
+"""The flow's name, namespace, seed, clock, rate, ``--set`` overrides and YAML text."""
+BUILD_METADATA = "sonoflow.build"
+VERSIONS_METADATA = "sonoflow.versions"
+DROPPED_METADATA = "sonoflow.dropped"
+"""Input-queue drops per operator and key (wall time only: sim time never drops)."""
+REPLAY_METADATA = "sonoflow.replay"
+ENDED_METADATA = "sonoflow.ended"
+"""Key -> how many messages the file holds of each stream that ended (its end marker came): replay
+ends a consumer's input after that many, as it ended live."""
 """Metadata record written at close: key -> str(messages missed, from sequence gaps)."""
 RECOVERED_METADATA = "sonoflow.recovered"
 """Metadata record :func:`recover` adds: where the data came from and what was lost."""

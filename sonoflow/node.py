@@ -2,7 +2,13 @@
 
 Started by the launcher (or a compose service) as ``python -m sonoflow.node FLOW --operator ID
 --connect ENDPOINT``. Subscriber callbacks only queue raw bytes; decoding, the operator and
-publishing all run on the main thread, in the order the stamp merge releases messages.
+publishing run on the main thread, in the order the stamp merge releases messages (in wall time,
+an operator without timers handles samples on Zenoh's thread instead, to save a thread hop).
+
+In sim time the node acknowledges what its operator handled on each input, and its publishers
+wait for their consumers' acknowledgements (``transport.FlowControl``): the flow runs as fast as
+its slowest operator and never drops. A restarted instance asks its producers to re-send what its
+predecessor had not handled, so the clock is paused across a restart, not skipped.
 """
 
 from __future__ import annotations
@@ -10,7 +16,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
-import json
 import logging
 import os
 import signal
@@ -19,7 +24,7 @@ import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,19 +32,28 @@ import zenoh
 
 from sonoflow.errors import MessageError, SonoflowError
 from sonoflow.flow import Flow, OperatorSpec, load_flow
-from sonoflow.harness import tick
-from sonoflow.host import OperatorHost, Output, SourceRunner
+from sonoflow.host import Output, SourceRunner, host_for
 from sonoflow.messages import decode
 from sonoflow.operator import Source
-from sonoflow.transport import (
+from sonoflow.protocol import (
     RECORDER_ID,
-    GapCounter,
-    SequencedPublisher,
+    Ack,
+    Control,
+    Status,
+    ack_key,
     alive_key,
     control_key,
+    resend_key,
+    status_key,
+)
+from sonoflow.timers import Timers, parse_rate
+from sonoflow.transport import (
+    Attachment,
+    FlowControl,
+    GapCounter,
+    SequencedPublisher,
     open_client,
     raw_attachment,
-    status_key,
     tune_allocator,
     unpack_attachment,
 )
@@ -51,35 +65,42 @@ STATUS_PERIOD_S = 0.5
 TRACEBACK_BEGIN = "--- traceback of operator "
 TRACEBACK_END = "--- end of traceback ---"
 START_WAIT_S = 120.0
+RECORDER_WINDOW = 512
+"""Sim time: how many messages of one key a publisher may be ahead of the recorder's writer."""
+LATENESS_NS = 5_000_000
+"""Wall time: how late data may arrive before a timer tick no longer waits for it."""
 
 log = logging.getLogger("sonoflow.node")
 
 
 @dataclass
 class PortQueue:
-    """Raw arrivals of one input; a full queue drops its oldest entry and counts it."""
+    """Raw arrivals of one input. In wall time a full queue drops its oldest entry and counts it;
+    in sim time it never drops (the producers' flow control bounds it)."""
 
     key: str
-    maxlen: int
-    items: deque[tuple[bytes, bytes | None]] = field(default_factory=deque)
+    maxlen: int | None
+    items: deque[tuple[bytes, bytes | None, bool]] = field(default_factory=deque)
+    """(payload, attachment, re-sent) in arrival order."""
     dropped: int = 0
 
 
 class Inbox:
-    """Where Zenoh's threads leave samples for the main thread, one bounded queue per input."""
+    """Where Zenoh's threads leave samples for the main thread, one queue per input."""
 
     def __init__(self) -> None:
         self.cond = threading.Condition()
         self.ports: dict[str, PortQueue] = {}
-        self.control: deque[str] = deque()
+        self.control: deque[Control] = deque()
+        self.stop_requested = False
         self.handler: Callable[[str, bytes, bytes | None], None] | None = None
-        """Set while an operator without timers runs: samples are handled on Zenoh's thread, under
-        ``cond``, instead of waking the main thread (that hand-off cost ~100 us per hop)."""
+        """Set while a wall-time operator without timers runs: samples are handled on Zenoh's
+        thread, under ``cond``, instead of waking the main thread (that hand-off cost ~100 us a hop)."""
 
-    def add_port(self, port: str, key: str, maxlen: int) -> None:
+    def add_port(self, port: str, key: str, maxlen: int | None) -> None:
         self.ports[port] = PortQueue(key=key, maxlen=maxlen)
 
-    def on_sample(self, port: str, sample: zenoh.Sample) -> None:
+    def on_sample(self, port: str, sample: zenoh.Sample, *, resent: bool = False) -> None:
         attachment = raw_attachment(sample)
         payload = sample.payload.to_bytes()
         with self.cond:
@@ -88,18 +109,26 @@ class Inbox:
                 self.cond.notify()
                 return
             queue = self.ports[port]
-            if len(queue.items) >= queue.maxlen:
+            if queue.maxlen is not None and len(queue.items) >= queue.maxlen:
                 queue.items.popleft()
                 queue.dropped += 1
-            queue.items.append((payload, attachment))
+            queue.items.append((payload, attachment, resent))
             self.cond.notify()
 
     def on_control(self, sample: zenoh.Sample) -> None:
+        control = Control.decode(sample.payload.to_bytes())
+        if control is None:
+            return
         with self.cond:
-            self.control.append(sample.payload.to_bytes().decode(errors="replace"))
+            self.control.append(control)
+            self.stop_requested |= control is Control.STOP
             self.cond.notify()
 
-    def take_control(self, timeout_s: float) -> list[str]:
+    def wake(self) -> None:
+        with self.cond:
+            self.cond.notify()
+
+    def take_control(self, timeout_s: float) -> list[Control]:
         """Control messages only: data that arrives before the start waits in its queue."""
         with self.cond:
             if not self.control:
@@ -108,80 +137,53 @@ class Inbox:
             self.control.clear()
         return control
 
-    def drain_data(self) -> list[tuple[str, bytes, bytes | None]]:
+    def drain_data(self) -> list[tuple[str, bytes, bytes | None, bool]]:
         """Everything queued, per port in arrival order; the caller holds ``cond``."""
         data = [(port, *item) for port, q in self.ports.items() for item in q.items]
         for q in self.ports.values():
             q.items.clear()
         return data
 
-    def take(self, timeout_s: float) -> tuple[list[tuple[str, bytes, bytes | None]], list[str]]:
+    def take(self, timeout_s: float) -> list[tuple[str, bytes, bytes | None, bool]]:
         with self.cond:
-            if not self.control and not any(q.items for q in self.ports.values()):
+            if timeout_s > 0 and not self.stop_requested and not any(q.items for q in self.ports.values()):
                 self.cond.wait(timeout_s)
-            data = self.drain_data()
-            control = list(self.control)
-            self.control.clear()
-        return data, control
+            return self.drain_data()
 
 
-class Timers:
-    """Ticks on wall-clock pacing with logical stamps (index * period), so counts are deterministic."""
+@dataclass
+class _Consumed:
+    """Sim time, one input: what arrived and what the operator has handled, for acknowledgements."""
 
-    def __init__(self, periods_ns: dict[str, int]) -> None:
-        self.periods_ns = periods_ns
-        self.next_index = dict.fromkeys(periods_ns, 0)
-        self.t0_ns = 0
-
-    def start(self) -> None:
-        self.t0_ns = time.monotonic_ns()
-
-    def due(self) -> list[tuple[str, Any]]:
-        """Every tick whose time has come, in stamp order (ties by port order)."""
-        now_ns = time.monotonic_ns() - self.t0_ns
-        out: list[tuple[int, int, str, Any]] = []
-        for rank, (port, period_ns) in enumerate(self.periods_ns.items()):
-            while self.next_index[port] * period_ns <= now_ns:
-                index = self.next_index[port]
-                out.append((index * period_ns, rank, port, tick(index, period_ns)))
-                self.next_index[port] += 1
-        out.sort(key=lambda e: (e[0], e[1]))
-        return [(port, msg) for _, _, port, msg in out]
-
-    def next_stamps_ns(self) -> dict[str, int]:
-        return {port: self.next_index[port] * period for port, period in self.periods_ns.items()}
-
-    def seconds_to_next(self) -> float:
-        if not self.periods_ns:
-            return STATUS_PERIOD_S
-        now_ns = time.monotonic_ns() - self.t0_ns
-        nxt = min(self.next_index[p] * period for p, period in self.periods_ns.items())
-        return max(0.0, (nxt - now_ns) / 1e9)
+    last_seen: tuple[int, int] = (-1, 0)
+    """(producer instance, sequence) of the newest message taken in (later duplicates are dropped)."""
+    in_merge: deque[tuple[int, int]] = field(default_factory=deque)
+    """(instance, sequence) of messages in the stamp merge, oldest first."""
+    released: int = 0
+    handled: tuple[int, int] = (0, 0)
+    acked: tuple[int, int] = (0, 0)
+    syncing: bool = False
+    """A restarted consumer: live messages wait in ``held`` until the producer's re-send is done."""
+    held: deque[tuple[bytes, bytes | None]] = field(default_factory=deque)
 
 
 class Node:
-    def __init__(self, flow: Flow, spec: OperatorSpec, session: zenoh.Session, *, instance: int) -> None:
+    def __init__(self, flow: Flow, spec: OperatorSpec, session: zenoh.Session, *, instance: int,
+                 rate: float | None = 1.0, recorder: bool = False, ended_keys: Sequence[str] = ()) -> None:
         self.flow = flow
         self.spec = spec
         self.session = session
         self.instance = instance
+        self.sim = flow.clock == "sim"
         ns = flow.namespace
         self.log = logging.getLogger(f"sonoflow.op.{spec.id}")
-        ordered = [p for p, i in spec.inputs.items() if i.ordered]
-        self.host = OperatorHost(
-            spec.cls,
-            operator_id=spec.id,
-            config=spec.config,
-            seed=flow.seed,
-            wired_inputs=list(spec.inputs),
-            unordered_inputs=[p for p in spec.inputs if p not in ordered],
-            timer_inputs=[p for p, i in spec.inputs.items() if i.kind == "timer"],
-            log=self.log,
-        )
+        self.host = host_for(spec, seed=flow.seed, log=self.log)
         self.inbox = Inbox()
-        self.timers = Timers({p: i.period_ns for p, i in spec.inputs.items() if i.kind == "timer" and i.period_ns})
+        self.timers = Timers({p: i.period_ns for p, i in spec.inputs.items() if i.kind == "timer" and i.period_ns},
+                             clock=flow.clock, rate=rate)
         self.publishers = {
-            port: SequencedPublisher(session, out.key, out.msgtype, instance=instance)
+            port: SequencedPublisher(session, out.key, out.msgtype, instance=instance,
+                                     flow_control=self._flow_control(out.key, recorder) if self.sim else None)
             for port, out in spec.outputs.items()
         }
         self.gaps = GapCounter()
@@ -189,12 +191,21 @@ class Node:
         self.in_by_port = dict.fromkeys(spec.inputs, 0)
         self.out_by_port = dict.fromkeys(spec.outputs, 0)
         self.state = "setup"
+        self.waiting_for = ""
+        self.consumed: dict[str, _Consumed] = {}
+        self._stop_event = threading.Event()
+        self._ended_at_start = [p for p, i in spec.inputs.items() if i.key is not None and i.key in set(ended_keys)]
         self._subscribers = []
         for port, inp in spec.inputs.items():
             if inp.kind == "timer" or inp.key is None:
                 continue
-            self.inbox.add_port(port, inp.key, inp.queue_size)
+            self.inbox.add_port(port, inp.key, None if self.sim else inp.queue_size)
+            self.consumed[port] = _Consumed(syncing=self.sim and instance > 0 and inp.kind == "operator"
+                                            and port not in self._ended_at_start)
             self._subscribers.append(session.declare_subscriber(inp.key, self._on_sample_for(port)))
+            if self.consumed[port].syncing:
+                self._subscribers.append(session.declare_subscriber(
+                    resend_key(ns, spec.id, inp.key), self._on_sample_for(port, resent=True)))
         self._subscribers.append(session.declare_subscriber(control_key(ns, spec.id), self.inbox.on_control))
         self._subscribers.append(session.declare_subscriber(control_key(ns, "start"), self.inbox.on_control))
         self._status_pub = session.declare_publisher(status_key(ns, spec.id))
@@ -203,10 +214,24 @@ class Node:
         self._publish_lock = threading.Lock()  # a source's device thread publishes beside the main thread
         self.source: SourceRunner | None = None
         if isinstance(self.host.operator, Source):
-            self.source = SourceRunner(self.host, self._publish, on_end=self._wake)
+            self.source = SourceRunner(self.host, self._publish, on_end=self.inbox.wake)
 
-    def _on_sample_for(self, port: str) -> Callable[[zenoh.Sample], None]:
-        return lambda sample: self.inbox.on_sample(port, sample)
+    def _flow_control(self, key: str, recorder: bool) -> FlowControl:
+        windows = self.flow.consumers_of(key)
+        record = self.flow.record
+        if recorder and record is not None and (record.keys is None or key in record.keys):
+            windows[RECORDER_ID] = RECORDER_WINDOW
+        restartable = any(self.flow.operators[c].restart.policy != "never" for c in windows if c != RECORDER_ID)
+        return FlowControl(self.flow.namespace, windows, retain=restartable,
+                           abort=lambda: self.inbox.stop_requested or self._stop_event.is_set(),
+                           on_wait=self._on_wait)
+
+    def _on_wait(self, who: str) -> None:
+        self.waiting_for = who
+        self.publish_status()
+
+    def _on_sample_for(self, port: str, *, resent: bool = False) -> Callable[[zenoh.Sample], None]:
+        return lambda sample: self.inbox.on_sample(port, sample, resent=resent)
 
     # -- status -----------------------------------------------------------------------------------
     def publish_status(self, *, force: bool = False, error: str | None = None) -> None:
@@ -214,21 +239,15 @@ class Node:
         if not force and now_s - self._last_status_s < STATUS_PERIOD_S:
             return
         self._last_status_s = now_s
-        status = {
-            "id": self.spec.id,
-            "instance": self.instance,
-            "state": self.state,
-            "in": sum(self.in_by_port.values()),
-            "out": sum(self.out_by_port.values()),
-            "in_by_port": self.in_by_port,
-            "out_by_port": self.out_by_port,
-            "missed": sum(self.gaps.missed.values()),
-            "dropped": sum(q.dropped for q in self.inbox.ports.values()),
-            "dropped_by_key": {q.key: q.dropped for q in self.inbox.ports.values() if q.dropped},
-            "undecodable": self.undecodable,
-            "error": error,
-        }
-        self._status_pub.put(json.dumps(status))
+        status = Status(
+            id=self.spec.id, state=self.state, instance=self.instance,
+            received=sum(self.in_by_port.values()), emitted=sum(self.out_by_port.values()),
+            in_by_port=self.in_by_port, out_by_port=self.out_by_port,
+            missed=sum(self.gaps.missed.values()),
+            dropped_by_key={q.key: q.dropped for q in self.inbox.ports.values() if q.dropped},
+            undecodable=self.undecodable, waiting_for=self.waiting_for, error=error,
+        )
+        self._status_pub.put(status.encode())
 
     # -- lifecycle --------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -241,9 +260,9 @@ class Node:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not stop_event.is_set():
             control = self.inbox.take_control(0.2)
-            if "start" in control:
+            if Control.START in control:
                 return True
-            if "stop" in control:
+            if Control.STOP in control:
                 return False
             self.publish_status()
         if stop_event.is_set():
@@ -255,28 +274,23 @@ class Node:
         ns = self.flow.namespace
         wanted = set(self.flow.operators) | ({RECORDER_ID} if self.flow.record else set())
         seen: set[str] = set()
-        lock = threading.Lock()
+        ready = threading.Event()
 
         def on_token(sample: zenoh.Sample) -> None:
-            with lock:
-                seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
+            seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
+            if wanted <= seen:
+                ready.set()
 
         sub = self.session.liveliness().declare_subscriber(alive_key(ns), on_token, history=True)
         deadline = time.monotonic() + timeout_s
         try:
-            while time.monotonic() < deadline:
-                with lock:
-                    if wanted <= seen:
-                        return
+            while not ready.wait(STATUS_PERIOD_S):
+                if time.monotonic() > deadline:
+                    raise SonoflowError(
+                        f"operator {self.spec.id!r}: peers {sorted(wanted - seen)} not up within {timeout_s:.0f} s")
                 self.publish_status()
-                time.sleep(0.05)
         finally:
             sub.undeclare()
-        raise SonoflowError(f"operator {self.spec.id!r}: peers {sorted(wanted - seen)} not up within {timeout_s:.0f} s")
-
-    def _wake(self) -> None:
-        with self.inbox.cond:
-            self.inbox.cond.notify()
 
     def _source_ended(self) -> bool:
         """True once a source's device thread returned; what it raised is raised here."""
@@ -287,11 +301,16 @@ class Node:
         return True
 
     def run(self, stop_event: threading.Event) -> None:
+        self._stop_event = stop_event
         self.state = "running"
+        for port in self._ended_at_start:  # its producer finished before this instance started
+            self._publish(self.host.end_input(port))
         if self.source is not None:
             self.source.start()
         try:
-            if self.timers.periods_ns:
+            if self.sim:
+                self._run_sim(stop_event)
+            elif self.timers.periods_ns:
                 self._run_with_timers(stop_event)
             else:
                 self._run_inline(stop_event)
@@ -301,11 +320,110 @@ class Node:
         self._source_ended()  # a failure raised after the stop still fails the operator
         self.state = "stopping"
         self._publish(self.host.stop())
+        self.waiting_for = ""
         for pub in self.publishers.values():
             pub.end()
+        self._send_acks()
+        for pub in self.publishers.values():
+            pub.wait_taken()
         self.state = "done"
         self.publish_status(force=True)
 
+    # -- sim time ---------------------------------------------------------------------------------
+    def _run_sim(self, stop_event: threading.Event) -> None:
+        """Virtual time: ticks fire when the operator has taken everything before them (and, with
+        a rate, not before their time); nothing is dropped; what was handled is acknowledged."""
+        ns = self.flow.namespace
+        for port, state in self.consumed.items():
+            if state.syncing:  # a restarted instance asks for what its predecessor had not handled
+                key = self.inbox.ports[port].key
+                self.session.put(ack_key(ns, self.spec.id, key), Ack(0, 0, self.instance).encode())
+        self.timers.start()
+        wait_s = 0.0
+        while True:
+            if stop_event.is_set() or self.inbox.stop_requested or self._source_ended():
+                self.host.ctx.finish()
+                return
+            for port, payload, raw_att, resent in self.inbox.take(wait_s):
+                self._on_raw(port, payload, raw_att, resent=resent)
+            busy = self._fire_ticks()
+            self._send_acks()
+            for pub in self.publishers.values():
+                pub.serve()
+            if self.host.ctx.finished or (self.host.data_ended and not self._ticks_left()):
+                return
+            self.waiting_for = "" if busy else self._blocked_on()
+            self.publish_status()
+            wait_s = 0.0 if busy else min(self.timers.seconds_to_next(STATUS_PERIOD_S), STATUS_PERIOD_S)
+
+    def _ticks_left(self) -> bool:
+        return any(self.timers.next_stamp_ns(p) <= self.host.last_data_ns for p in self.timers.periods_ns)
+
+    def _fire_ticks(self, limit: int = 64) -> bool:
+        """Push the ticks that may fire now; True if any did (more may follow at once)."""
+        fired = 0
+        for port in self.timers.periods_ns:
+            while fired < limit and not self.host.ctx.finished:
+                stamp_ns = self.timers.next_stamp_ns(port)
+                if self.host.data_ended:
+                    if stamp_ns > self.host.last_data_ns:
+                        break  # the data ended before this tick: it never fires
+                elif self.host.merge.pending(port) or self.timers.seconds_to(stamp_ns) > 0:
+                    break  # the last tick still waits for data, or it is not yet its time
+                self.in_by_port[port] += 1
+                self._publish(self.host.push(port, self.timers.pop(port)))
+                fired += 1
+            self._publish(self.host.advance(port, self.timers.next_stamp_ns(port) - 1))
+        return fired > 0
+
+    def _blocked_on(self) -> str:
+        """Which inputs the stamp merge waits for (for the status block of a stalled sim flow)."""
+        waiting = [p for p, st in self.consumed.items() if not st.in_merge and self.host.merge.pending(p) == 0]
+        return "input " + ", ".join(waiting) if waiting and any(st.in_merge for st in self.consumed.values()) else ""
+
+    def _send_acks(self) -> None:
+        if not self.sim:
+            return
+        for port, state in self.consumed.items():
+            released = self.host.merge.released[port]
+            while state.released < released and state.in_merge:
+                state.handled = state.in_merge.popleft()
+                state.released += 1
+            if state.handled != state.acked:
+                state.acked = state.handled
+                key = self.inbox.ports[port].key
+                ack = Ack(state.handled[0], state.handled[1], self.instance)
+                self.session.put(ack_key(self.flow.namespace, self.spec.id, key), ack.encode())
+
+    def _take_in(self, port: str, att: Attachment, *, resent: bool, raw: tuple[bytes, bytes | None]) -> bool:
+        """Sim time: False for a message this instance must not hand on (a duplicate, or a live one
+        that waits for the re-send of what came before it)."""
+        state = self.consumed[port]
+        if state.syncing:
+            if not resent:
+                state.held.append(raw)
+                return False
+            if att.resend_done:
+                state.syncing = False
+                state.last_seen = (att.instance, att.sequence)
+                if att.end_of_stream:
+                    self._end_input(port)
+                held, state.held = state.held, deque()
+                for payload, raw_att in held:
+                    self._on_raw(port, payload, raw_att)
+                return False
+        elif resent:
+            return False
+        instance, last = state.last_seen
+        if instance == att.instance and att.sequence <= last and not att.end_of_stream:
+            return False
+        state.last_seen = (att.instance, att.sequence)
+        return True
+
+    def _end_input(self, port: str) -> None:
+        self._publish(self.host.end_input(port))
+
+    # -- wall time --------------------------------------------------------------------------------
     def _run_inline(self, stop_event: threading.Event) -> None:
         """Data inputs only: handle each sample on the thread that received it, in order."""
         failure: list[BaseException] = []
@@ -320,12 +438,12 @@ class Node:
 
         cond = self.inbox.cond
         with cond:
-            for port, payload, raw_att in self.inbox.drain_data():  # what came before the start signal
+            for port, payload, raw_att, _ in self.inbox.drain_data():  # what came before the start signal
                 self._on_raw(port, payload, raw_att)
             self.inbox.handler = handle
             try:
                 while not (self.host.finished or failure):
-                    if stop_event.is_set() or "stop" in self.inbox.control or self._source_ended():
+                    if stop_event.is_set() or self.inbox.stop_requested or self._source_ended():
                         self.host.ctx.finish()
                         break
                     cond.wait(STATUS_PERIOD_S)
@@ -336,9 +454,12 @@ class Node:
             raise failure[0]
 
     def _run_with_timers(self, stop_event: threading.Event) -> None:
+        """Ticks fire on the wall clock; data late by more than LATENESS_NS no longer holds them
+        back (a frozen producer must not freeze a robot's control loop)."""
+        data_ports = [p for p in self.consumed if self.spec.inputs[p].ordered]
         self.timers.start()
         while not self.host.finished:
-            if stop_event.is_set() or self._source_ended():
+            if stop_event.is_set() or self.inbox.stop_requested or self._source_ended():
                 self.host.ctx.finish()
                 break
             for port, msg in self.timers.due():
@@ -346,25 +467,29 @@ class Node:
                 self._publish(self.host.push(port, msg))
                 if self.host.finished:
                     break
-            for port, next_ns in self.timers.next_stamps_ns().items():
+            watermark_ns = time.time_ns() - LATENESS_NS
+            for port in data_ports:
+                self._publish(self.host.advance(port, watermark_ns))
+            for port in self.timers.periods_ns:
                 # No earlier tick can come: let data stamped before the next tick through now.
-                self._publish(self.host.advance(port, next_ns - 1))
-            data, control = self.inbox.take(min(self.timers.seconds_to_next(), STATUS_PERIOD_S))
-            if "stop" in control:
-                self.host.ctx.finish()
-            for port, payload, raw_att in data:
+                self._publish(self.host.advance(port, self.timers.next_stamp_ns(port) - 1))
+            for port, payload, raw_att, _ in self.inbox.take(self.timers.seconds_to_next(STATUS_PERIOD_S)):
                 self._on_raw(port, payload, raw_att)
             self.publish_status()
 
-    def _on_raw(self, port: str, payload: bytes, raw_att: bytes | None) -> None:
+    # -- both -------------------------------------------------------------------------------------
+    def _on_raw(self, port: str, payload: bytes, raw_att: bytes | None, *, resent: bool = False) -> None:
         key = self.inbox.ports[port].key
         att = unpack_attachment(raw_att)
         if att is not None:
+            if self.sim and not self._take_in(port, att, resent=resent, raw=(payload, raw_att)):
+                return
             self.gaps.observe(key, att)
             if att.end_of_stream:
-                self._publish(self.host.end_input(port))
+                self._end_input(port)
                 return
         msgtype = self.spec.inputs[port].msgtype
+        seq = (att.instance, att.sequence) if att is not None else None
         try:
             msg = decode(memoryview(payload), msgtype)  # a bytes slice would copy the pixels
         except MessageError as exc:
@@ -372,9 +497,22 @@ class Node:
             self.undecodable[key] = count
             if count == 1:
                 self.log.error("undecodable payload on key %r (input %r): %s; skipping such payloads", key, port, exc)
+            self._handled_at_once(port, seq)
             return
         self.in_by_port[port] += 1
+        if self.host.ctx.finished:
+            self._handled_at_once(port, seq)
+            return
+        if self.sim and seq is not None:
+            self.consumed[port].in_merge.append(seq)
+        elif self.sim:
+            self.consumed[port].released -= 1  # a foreign message: passes through the merge unacknowledged
         self._publish(self.host.push(port, msg))
+
+    def _handled_at_once(self, port: str, seq: tuple[int, int] | None) -> None:
+        state = self.consumed.get(port)
+        if self.sim and state is not None and seq is not None and not state.in_merge:
+            state.handled = seq
 
     def _publish(self, outputs: list[Output]) -> None:
         with self._publish_lock:
@@ -387,6 +525,8 @@ class Node:
             self._token.undeclare()
         for sub in self._subscribers:
             sub.undeclare()
+        for pub in self.publishers.values():
+            pub.undeclare()
 
 
 def process_parser(prog: str) -> argparse.ArgumentParser:
@@ -396,6 +536,8 @@ def process_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--connect", required=True)
     parser.add_argument("--seed", type=int)
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--clock", choices=["sim", "wall"])
+    parser.add_argument("--rate", default="1", help="sim time: a multiple of real time, or max")
     parser.add_argument("--parent-pid", type=int)
     return parser
 
@@ -417,6 +559,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = process_parser("python -m sonoflow.node")
     parser.add_argument("--operator", required=True)
     parser.add_argument("--instance", type=int, default=0)
+    parser.add_argument("--recorder", action="store_true",
+                        help="a recorder takes the flow's keys (sim time waits for it)")
+    parser.add_argument("--ended", action="append", default=[], metavar="KEY",
+                        help="an input key whose producer has already finished")
     start = parser.add_mutually_exclusive_group()
     start.add_argument("--no-wait", action="store_true", help="start at once (a restarted operator)")
     start.add_argument("--barrier", action="store_true",
@@ -429,8 +575,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop_event.set())
 
     try:
-        flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides)
-    except SonoflowError as exc:
+        flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides, clock=args.clock, only=args.operator)
+        rate = parse_rate(args.rate)
+    except (SonoflowError, ValueError) as exc:
         print(str(exc), file=sys.stderr)
         return EXIT_SETUP_FAILED
     spec = flow.operators.get(args.operator)
@@ -441,7 +588,8 @@ def main(argv: list[str] | None = None) -> int:
     node: Node | None = None
     phase = "setup"
     try:
-        node = Node(flow, spec, session, instance=args.instance)
+        node = Node(flow, spec, session, instance=args.instance, rate=rate, recorder=args.recorder,
+                    ended_keys=args.ended)
         node.setup()
         phase = "start"
         if args.barrier:

@@ -25,27 +25,28 @@ import zenoh
 from sonoflow import __version__
 from sonoflow.errors import SonoflowError
 from sonoflow.flow import Flow, load_flow
-from sonoflow.mcapio import RecordingWriter
+from sonoflow.mcapio import (
+    BUILD_METADATA,
+    DROPPED_METADATA,
+    ENDED_METADATA,
+    FLOW_METADATA,
+    VERSIONS_METADATA,
+    RecordingWriter,
+)
 from sonoflow.messages import message_class, msgdef, stamp_ns_from_cdr
 from sonoflow.node import prepare_process, process_parser
-from sonoflow.transport import (
-    RECORDER_ID,
-    GapCounter,
-    alive_key,
-    control_key,
-    msgtype_from_encoding,
-    open_client,
-    raw_attachment,
-    status_key,
-    unpack_attachment,
-)
+from sonoflow.protocol import RECORDER_ID, Ack, Status, ack_key, alive_key, control_key, status_key
+from sonoflow.transport import GapCounter, msgtype_from_encoding, open_client, raw_attachment, unpack_attachment
 
 log = logging.getLogger("sonoflow.recorder")
 END_WAIT_S = 2.0
+ACK_EVERY = 32
+"""Sim time: acknowledge a key at least every this many written messages (and whenever idle)."""
 _STOP = object()
 
 
-def build_metadata(flow: Flow) -> dict[str, dict[str, str]]:
+
+def build_metadata(flow: Flow, *, rate: str = "1") -> dict[str, dict[str, str]]:
     """What a recording needs to be understood later: the flow itself, seed, code revision, versions."""
     try:
         revision = subprocess.run(
@@ -64,21 +65,27 @@ def build_metadata(flow: Flow) -> dict[str, dict[str, str]]:
         except importlib.metadata.PackageNotFoundError:
             continue
     return {
-        "sonoflow.flow": {
+        FLOW_METADATA: {
             "name": flow.name,
             "namespace": flow.namespace,
             "seed": str(flow.seed),
             "path": str(flow.path or ""),
             "yaml": flow.text,
+            "clock": flow.clock,
+            "rate": rate,
+            "overrides": json.dumps(list(flow.overrides)),
         },
-        "sonoflow.build": {"git_revision": (revision or "unknown") + ("-dirty" if dirty else "")},
-        "sonoflow.versions": versions,
+        BUILD_METADATA: {"git_revision": (revision or "unknown") + ("-dirty" if dirty else "")},
+        VERSIONS_METADATA: versions,
     }
 
 
 class Recorder:
-    def __init__(self, flow: Flow, session: zenoh.Session, out_path: Path, *, chunk_size: int | None = None):
+    def __init__(self, flow: Flow, session: zenoh.Session, out_path: Path, *, chunk_size: int | None = None,
+                 rate: str = "1"):
         self.flow = flow
+        self._acks: dict[str, tuple[int, int, int]] = {}
+        """Sim time: key -> (producer instance, sequence written, messages since the last ack)."""
         self.session = session
         self.out_path = out_path
         self.key_types = flow.output_types()
@@ -91,12 +98,13 @@ class Recorder:
         kwargs: dict[str, Any] = {"chunk_size": chunk_size} if chunk_size else {}
         out_path.parent.mkdir(parents=True, exist_ok=True)
         self.writer = RecordingWriter(out_path, **kwargs)
-        for name, data in build_metadata(flow).items():
+        for name, data in build_metadata(flow, rate=rate).items():
             self.writer.add_metadata(name, data)
         self.samples: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.gaps = GapCounter()
         self.ended: set[str] = set()
         self.written = 0
+        self.written_by_key: dict[str, int] = {}
         self.received = 0
         self.unknown_type: dict[str, int] = {}
         self.stop_requested = threading.Event()
@@ -121,24 +129,39 @@ class Recorder:
     def _on_status(self, sample: zenoh.Sample) -> None:
         """Keep each operator's input-queue drops: they happen after the recorder saw the message,
         so sequence gaps cannot show them, yet a replay of such a run will not match it."""
-        try:
-            status = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            return
-        dropped = status.get("dropped_by_key")
-        if isinstance(dropped, dict) and dropped:
-            self.dropped_by_operator[str(status.get("id"))] = {str(k): int(v) for k, v in dropped.items()}
+        status = Status.decode(sample.payload.to_bytes())
+        if status is not None and status.dropped_by_key:
+            self.dropped_by_operator[status.id] = dict(status.dropped_by_key)
 
     def _write_loop(self) -> None:
         while True:
             try:
                 item = self.samples.get(timeout=0.02)
             except queue.Empty:
+                self._send_acks(force=True)
                 self.writer.poll(time.time_ns())  # a quiet key must not keep a chunk open for long
                 continue
             if item is _STOP:
+                self._send_acks(force=True)
                 return
             self._write(*item)
+            if self.samples.empty():
+                self._send_acks(force=True)
+
+    def _note_written(self, key: str, instance: int, sequence: int) -> None:
+        if self.flow.clock != "sim":
+            return
+        _, _, since = self._acks.get(key, (instance, 0, 0))
+        self._acks[key] = (instance, sequence, since + 1)
+        if since + 1 >= ACK_EVERY:
+            self._send_acks(force=False)
+
+    def _send_acks(self, *, force: bool) -> None:
+        """Tell the publishers how far the file has them (sim time: they wait for it)."""
+        for key, (instance, sequence, since) in self._acks.items():
+            if since and (force or since >= ACK_EVERY):
+                self.session.put(ack_key(self.flow.namespace, RECORDER_ID, key), Ack(instance, sequence, 0).encode())
+                self._acks[key] = (instance, sequence, 0)
 
     def _write(self, key: str, payload: bytes, raw_att: bytes | None, encoding: str, log_time_ns: int) -> None:
         self.received += 1
@@ -148,6 +171,7 @@ class Recorder:
             if att.end_of_stream:
                 self.ended.add(key)
                 return
+            self._note_written(key, att.instance, att.sequence)  # even when not kept: nothing to wait for
         if self.wanted is not None and key not in self.wanted:
             return
         msgtype = msgtype_from_encoding(encoding) or self.key_types.get(key)
@@ -173,17 +197,12 @@ class Recorder:
             sequence=att.sequence if att else 0,
         )
         self.written += 1
+        self.written_by_key[key] = self.written_by_key.get(key, 0) + 1
 
     def publish_status(self, state: str) -> None:
-        status = {
-            "id": RECORDER_ID,
-            "state": state,
-            "in": self.received,
-            "out": self.written,
-            "missed": sum(self.gaps.missed.values()),
-            "queue": self.samples.qsize(),
-        }
-        self._status.put(json.dumps(status))
+        status = Status(id=RECORDER_ID, state=state, received=self.received, emitted=self.written,
+                        missed=sum(self.gaps.missed.values()), queue=self.samples.qsize())
+        self._status.put(status.encode())
 
     def wait_for_streams_to_end(self, timeout_s: float) -> None:
         """Give in-flight messages time to arrive: until every seen flow key ended, or the timeout."""
@@ -201,7 +220,8 @@ class Recorder:
         self._thread.join()
         dropped = {f"{op}:{key}": str(n) for op, keys in sorted(self.dropped_by_operator.items())
                    for key, n in sorted(keys.items())}
-        self.writer.add_metadata("sonoflow.dropped", dropped)
+        self.writer.add_metadata(DROPPED_METADATA, dropped)
+        self.writer.add_metadata(ENDED_METADATA, {k: str(self.written_by_key.get(k, 0)) for k in sorted(self.ended)})
         self.writer.close(missed_per_key=dict(self.gaps.missed))
         self._token.undeclare()
 
@@ -212,10 +232,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not prepare_process(args):
         return 1
-    flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides)
+    flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides, clock=args.clock)
     session = open_client(args.connect)
     chunk_size = flow.record.chunk_size if flow.record else None
-    recorder = Recorder(flow, session, Path(args.out), chunk_size=chunk_size)
+    recorder = Recorder(flow, session, Path(args.out), chunk_size=chunk_size, rate=args.rate)
     terminated = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: terminated.set())
     signal.signal(signal.SIGINT, lambda *_: terminated.set())

@@ -15,12 +15,20 @@ from pathlib import Path
 from typing import Any
 
 from sonoflow.errors import SonoflowError
-from sonoflow.flow import Flow
+from sonoflow.flow import Flow, load_flow, parse_flow
 from sonoflow.harness import timer_ticks
-from sonoflow.host import OperatorHost, Output
-from sonoflow.mcapio import RecordedMessage, Recording, RecordingWriter, read_recording
+from sonoflow.host import OperatorHost, Output, host_for
+from sonoflow.mcapio import (
+    ENDED_METADATA,
+    FLOW_METADATA,
+    MISSED_METADATA,
+    REPLAY_METADATA,
+    RecordedMessage,
+    Recording,
+    RecordingWriter,
+    read_recording,
+)
 from sonoflow.messages import decode, encode, has_header, msgdef, stamp_ns_of
-from sonoflow.operator import Source
 
 
 @dataclass(frozen=True)
@@ -57,13 +65,41 @@ class _Route:
     output_keys: dict[str, str]
 
 
+def flow_of_recording(
+    recording_path: str | Path,
+    *,
+    flow_path: str | Path | None = None,
+    seed: int | None = None,
+    overrides: Sequence[str] | None = None,
+) -> Flow:
+    """The flow a recording was made with: its YAML, seed and ``--set`` overrides from the metadata;
+    ``flow_path``, ``seed`` and ``overrides`` replace what they name."""
+    import json
+
+    meta = read_recording(recording_path).metadata.get(FLOW_METADATA, {})
+    if overrides is None:
+        try:
+            overrides = [str(o) for o in json.loads(meta.get("overrides", "[]"))]
+        except ValueError:
+            overrides = []
+    if seed is None and meta.get("seed", "").isdigit():
+        seed = int(meta["seed"])
+    clock = meta.get("clock") if meta.get("clock") in ("sim", "wall") else None
+    if flow_path is not None:
+        return load_flow(flow_path, seed=seed, overrides=overrides, clock=clock)  # type: ignore[arg-type]
+    if not meta.get("yaml"):
+        raise SonoflowError(f"{recording_path}: the recording carries no flow; give --flow")
+    return parse_flow(meta["yaml"], source=f"{recording_path} (recorded flow)", seed=seed, overrides=overrides,
+                      clock=clock)  # type: ignore[arg-type]
+
+
 def _check_through(flow: Flow, through: Sequence[str]) -> None:
     for op in through:
         if op not in flow.operators:
             close = difflib.get_close_matches(op, list(flow.operators), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise SonoflowError(f"--through: flow {flow.name!r} has no operator {op!r}{hint}")
-        if issubclass(flow.operators[op].cls, Source):
+        if flow.operators[op].reads_device:
             raise SonoflowError(
                 f"--through: operator {op!r} ({flow.operators[op].use}) is a source that reads a device; "
                 "its recorded outputs are replayed, so replay through the operators downstream of it"
@@ -83,15 +119,7 @@ def replay(
     result = ReplayResult(recording=rec, through=list(through))
     routes = {
         op: _Route(
-            host=OperatorHost(
-                flow.operators[op].cls,
-                operator_id=op,
-                config=flow.operators[op].config,
-                seed=flow.seed,
-                wired_inputs=list(flow.operators[op].inputs),
-                unordered_inputs=[p for p, i in flow.operators[op].inputs.items() if not i.ordered],
-                timer_inputs=[p for p, i in flow.operators[op].inputs.items() if i.kind == "timer"],
-            ),
+            host=host_for(flow.operators[op], seed=flow.seed),
             output_keys={p: o.key for p, o in flow.operators[op].outputs.items()},
         )
         for op in through
@@ -119,14 +147,16 @@ def replay(
     writer = RecordingWriter(out_path) if out_path else None
     if writer:
         for name, data in rec.metadata.items():
-            if name != "sonoflow.missed":
+            if name != MISSED_METADATA:
                 writer.add_metadata(name, data)
-        writer.add_metadata("sonoflow.replay", {"source": str(rec.path), "through": ",".join(through)})
+        writer.add_metadata(REPLAY_METADATA, {"source": str(rec.path), "through": ",".join(through)})
     for r in routes.values():
         r.host.setup()
     sequence: dict[str, int] = {}
     first_ns: int | None = None
     last_ns = 0
+
+    finished: set[str] = set()
 
     def route(op: str, outputs: list[Output], log_time_ns: int) -> None:
         pending = [(op, outputs)]
@@ -147,6 +177,13 @@ def replay(
                 for dst, dst_port, _ in consumers.get(key, []):
                     if dst in routes:
                         pending.append((dst, routes[dst].host.push(dst_port, msg)))
+            if routes[src].host.finished and src not in finished:
+                finished.add(src)  # its streams end here, as they did live: on_stop first, then the ends
+                route(src, routes[src].host.stop(), log_time_ns)
+                for key in routes[src].output_keys.values():
+                    for dst, dst_port, _ in consumers.get(key, []):
+                        if dst in routes:
+                            route(dst, routes[dst].host.end_input(dst_port), log_time_ns)
 
     def recorded() -> Iterator[tuple[int, int, str, Any]]:
         stamp_ns = 0  # a headerless message's publish_time is its log time: keep it where it was
@@ -155,6 +192,8 @@ def replay(
                 stamp_ns = m.publish_time_ns
             yield stamp_ns, 1, "", m
 
+    ended_after = {k: int(v) for k, v in rec.metadata.get(ENDED_METADATA, {}).items() if v.isdigit()}
+    fed: dict[str, int] = {}
     events = heapq.merge(recorded(), *timers, key=lambda e: (e[0], e[1])) if timers else recorded()
     for _stamp, is_data, tag, item in events:
         if not is_data:
@@ -174,6 +213,10 @@ def replay(
         for op, port, msgtype in consumers.get(m.key, []):
             result.messages_in += 1
             route(op, routes[op].host.push(port, decode(m.payload, msgtype)), m.log_time_ns)
+        fed[m.key] = fed.get(m.key, 0) + 1
+        if fed[m.key] == ended_after.get(m.key):  # the stream ended here live: end it here too
+            for op, port, _ in consumers.get(m.key, []):
+                route(op, routes[op].host.end_input(port), m.log_time_ns)
         if timers and all(r.host.finished for r in routes.values()):
             break
     for op in flow.topological_order():
@@ -183,7 +226,7 @@ def replay(
                 route(op, host.end_input(port), last_ns)
             route(op, host.stop(), last_ns)
     if writer:
-        missed = rec.metadata.get("sonoflow.missed", {})
+        missed = rec.metadata.get(MISSED_METADATA, {})
         writer.close(missed_per_key={k: int(v) for k, v in missed.items() if k not in produced})
     result.duration_ns = last_ns - (first_ns or last_ns)
     if compare:

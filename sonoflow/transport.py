@@ -1,9 +1,11 @@
-"""Zenoh plumbing: session configs, sequence-numbered publishing, gap counting, control keys.
+"""Zenoh plumbing: session configs, sequence-numbered publishing with flow control, gap counting.
 
 Operators run as clients that listen nowhere (a listening peer would accept connections that bypass
-the router's access control) with multicast scouting off. Data goes out with congestion control
-DROP, so one stalled subscriber cannot freeze a publisher; every message carries a sequence number
-in its attachment, so what DROP costs is counted instead of hidden.
+the router's access control) with multicast scouting off. Every message carries a sequence number
+in its attachment. In wall time data goes out with congestion control DROP, so one stalled
+subscriber cannot freeze a publisher, and the numbers count what that costs; in sim time consumers
+acknowledge what they handled and publishers wait for them (credit-based flow control), so no
+message is ever lost and the results cannot depend on which process was faster.
 """
 
 from __future__ import annotations
@@ -12,34 +14,24 @@ import ctypes
 import json
 import socket
 import struct
+import threading
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
 
 from sonoflow.messages import encode, msgtype_of
+from sonoflow.protocol import Ack, resend_key
 
 ATTACHMENT = struct.Struct("<2sBBIQ")
 """magic b"sf", version, flags, publisher instance (restart count), sequence number."""
 ATTACHMENT_MAGIC = b"sf"
 ATTACHMENT_VERSION = 1
 FLAG_END_OF_STREAM = 0x01
-
-RECORDER_ID = "_recorder"
-
-
-def alive_key(namespace: str, operator_id: str = "*") -> str:
-    return f"{namespace}/@alive/{operator_id}"
-
-
-def status_key(namespace: str, operator_id: str = "*") -> str:
-    return f"{namespace}/@status/{operator_id}"
-
-
-def control_key(namespace: str, target: str) -> str:
-    """``target`` is an operator id, or ``start`` for the flow-wide start signal."""
-    return f"{namespace}/@ctl/{target}"
-
+FLAG_RESEND_DONE = 0x02
+"""On a re-send key: everything up to the sequence was re-sent (with END, and the stream ended)."""
 
 def free_loopback_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""
@@ -124,6 +116,10 @@ class Attachment:
     def end_of_stream(self) -> bool:
         return bool(self.flags & FLAG_END_OF_STREAM)
 
+    @property
+    def resend_done(self) -> bool:
+        return bool(self.flags & FLAG_RESEND_DONE)
+
 
 def raw_attachment(sample: zenoh.Sample) -> bytes | None:
     return sample.attachment.to_bytes() if sample.attachment is not None else None
@@ -143,23 +139,117 @@ def unpack_attachment(raw: bytes | None) -> Attachment | None:
     return Attachment(flags=flags, instance=instance, sequence=sequence)
 
 
-class SequencedPublisher:
-    """One output key: DROP congestion control, a rising sequence number, and an end marker."""
+@dataclass
+class FlowControl:
+    """Sim time: how one output key is paced by the consumers the flow wires to it.
 
-    def __init__(self, session: zenoh.Session, key: str, msgtype: str, *, instance: int = 0) -> None:
+    ``windows`` maps each consumer id (the recorder's too) to how many messages the publisher may be
+    ahead of it; ``retain`` keeps the unacknowledged ones for a consumer that restarts; ``abort``
+    says the flow is stopping, so a wait must give up; ``on_wait`` is called about twice a second
+    while a put waits, with who it waits for.
+    """
+
+    namespace: str
+    windows: dict[str, int]
+    retain: bool = False
+    abort: Callable[[], bool] = lambda: False
+    on_wait: Callable[[str], None] = lambda _who: None
+
+
+class _Credit:
+    """The acknowledgements of one key's consumers, and what it must re-send to a restarted one."""
+
+    def __init__(self, session: zenoh.Session, key: str, control: FlowControl, instance: int) -> None:
+        self.key = key
+        self.control = control
+        self.instance = instance
+        self.cond = threading.Condition()
+        self.acked = dict.fromkeys(control.windows, 0)
+        self.consumer_instance = dict.fromkeys(control.windows, 0)
+        self.requests: list[str] = []
+        self.retained: deque[tuple[int, bytes]] = deque()
+        self._prefix = f"{control.namespace}/@ack/"
+        self._sub = session.declare_subscriber(f"{self._prefix}*/{key}", self._on_ack)
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        consumer = str(sample.key_expr)[len(self._prefix):].split("/", 1)[0]
+        ack = Ack.decode(sample.payload.to_bytes())
+        if ack is None or consumer not in self.acked:
+            return
+        with self.cond:
+            if ack.consumer_instance > self.consumer_instance[consumer]:
+                self.consumer_instance[consumer] = ack.consumer_instance
+                if ack.sequence == 0:
+                    self.requests.append(consumer)  # a restarted consumer: send it what is retained
+            if ack.producer_instance == self.instance and ack.sequence > self.acked[consumer]:
+                self.acked[consumer] = ack.sequence
+                floor = min(self.acked.values())
+                while self.retained and self.retained[0][0] <= floor:
+                    self.retained.popleft()
+            self.cond.notify_all()
+
+    def behind(self, sequence: int) -> str | None:
+        """The first consumer that ``sequence`` would put more than its window ahead of."""
+        for consumer, window in self.control.windows.items():
+            if sequence - self.acked[consumer] > window:
+                return consumer
+        return None
+
+    def wait(self, ready: Callable[[], str | None], serve: Callable[[], None]) -> bool:
+        """Wait until ``ready()`` names no one to wait for; False if the flow stops first."""
+        waited_s = 0.0
+        while True:
+            with self.cond:
+                who = ready()
+                if who is None and not self.requests:
+                    return True
+                if not self.requests:
+                    self.cond.wait(0.05)
+                    waited_s += 0.05
+            serve()
+            if self.control.abort():
+                return False
+            if waited_s >= 0.5:
+                waited_s = 0.0
+                if who is not None:
+                    self.control.on_wait(f"{who} to take {self.key}")
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class SequencedPublisher:
+    """One output key: a rising sequence number in the attachment, and an end marker.
+
+    Without flow control (wall time) it publishes with congestion control DROP, so one stalled
+    subscriber cannot freeze the publisher, and the sequence numbers count what that costs. With it
+    (sim time) it publishes with BLOCK and waits while any consumer is a window behind, so nothing
+    is ever dropped: a slow consumer slows the flow instead of changing its results.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, msgtype: str, *, instance: int = 0,
+                 flow_control: FlowControl | None = None) -> None:
         self.key = key
         self.msgtype = msgtype
         self._session = session
         self._instance = instance
         self._encoding = encoding_for(msgtype)
-        self._publisher = session.declare_publisher(
-            key, encoding=self._encoding, congestion_control=zenoh.CongestionControl.DROP
-        )
+        congestion = zenoh.CongestionControl.BLOCK if flow_control else zenoh.CongestionControl.DROP
+        self._publisher = session.declare_publisher(key, encoding=self._encoding, congestion_control=congestion)
+        self._credit = _Credit(session, key, flow_control, instance) if flow_control else None
         self.sequence = 0
+        self.ended = False
 
     def put(self, payload: bytes | memoryview) -> None:
+        credit = self._credit
+        if credit is not None and not credit.wait(lambda: credit.behind(self.sequence + 1), self.serve):
+            return  # the flow is stopping: nobody will take it
         self.sequence += 1
-        self._publisher.put(_as_buffer(payload), attachment=pack_attachment(self.sequence, instance=self._instance))
+        buffer = _as_buffer(payload)
+        self._publisher.put(buffer, attachment=pack_attachment(self.sequence, instance=self._instance))
+        if credit is not None and credit.control.retain:
+            with credit.cond:
+                credit.retained.append((self.sequence, bytes(buffer)))
 
     def put_message(self, msg: Any) -> None:
         if msgtype_of(msg) != self.msgtype:
@@ -168,6 +258,7 @@ class SequencedPublisher:
 
     def end(self) -> None:
         """Tell subscribers this stream is complete. BLOCK so the marker itself is never dropped."""
+        self.ended = True
         self._session.put(
             self.key,
             b"",
@@ -176,7 +267,41 @@ class SequencedPublisher:
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
 
+    def wait_taken(self) -> None:
+        """Sim time, after ``end``: wait until every consumer has taken the whole stream, so one
+        that restarts on the way still gets what it missed from this process. End every stream of
+        a process before waiting on any: a consumer may need another one's end to go on."""
+        credit = self._credit
+        if credit is not None:
+            final = self.sequence
+
+            def waiting() -> str | None:
+                return next((c for c, seq in credit.acked.items() if seq < final), None)
+
+            credit.wait(waiting, self.serve)
+
+    def serve(self) -> None:
+        """Re-send what restarted consumers had not taken (called on the publishing thread)."""
+        credit = self._credit
+        if credit is None:
+            return
+        with credit.cond:
+            requests, credit.requests = credit.requests, []
+            pending = {c: [(s, p) for s, p in credit.retained if s > credit.acked[c]] for c in requests}
+        for consumer, items in pending.items():
+            key = resend_key(credit.control.namespace, consumer, self.key)
+            for sequence, payload in items:
+                self._session.put(key, payload, encoding=self._encoding,
+                                  attachment=pack_attachment(sequence, instance=self._instance),
+                                  congestion_control=zenoh.CongestionControl.BLOCK)
+            flags = FLAG_RESEND_DONE | (FLAG_END_OF_STREAM if self.ended else 0)
+            self._session.put(key, b"", encoding=self._encoding,
+                              attachment=pack_attachment(self.sequence, instance=self._instance, flags=flags),
+                              congestion_control=zenoh.CongestionControl.BLOCK)
+
     def undeclare(self) -> None:
+        if self._credit is not None:
+            self._credit.close()
         self._publisher.undeclare()
 
 

@@ -3,8 +3,9 @@
 # which ends the echo and with it the flow.
 flow: bench_echo
 seed: 0
+clock: wall   # fed by the driver's wall clock; bench_hop_latency.py also runs it with --clock sim
 operators:
   - id: echo
-    use: operators.bench:Echo
+    use: tests.operators.bench:Echo
     inputs:
       image: {key: bench_echo/driver/image}

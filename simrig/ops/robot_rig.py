@@ -91,15 +91,19 @@ class RobotRig(Operator):
         self.sim = RobotSim(rig, GriddedTissue.from_surface(self.patient))
         self._published_truth = False
         self._mode = ""
+        self._origin_ns: int | None = None
 
     def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
         stamp_ns = stamp_ns_of(msg) or 0
+        if self._origin_ns is None:  # a wall-clock flow stamps in ns since the epoch; physics counts from 0
+            self._origin_ns = stamp_ns - stamp_ns % self.sim.step_ns
+        sim_ns = stamp_ns - self._origin_ns
         if port == "command":
             target = pose_from_msg(msg.target)
             # A refusal comes back as a safety event, published on the status key with the next tick.
-            self.sim.submit_command(Command.make(stamp_ns, target.position_m, target.quat_xyzw, msg.force_n))
+            self.sim.submit_command(Command.make(sim_ns, target.position_m, target.quat_xyzw, msg.force_n))
             return
-        steps = (stamp_ns - self.sim.sim_time_ns) // self.sim.step_ns
+        steps = (sim_ns - self.sim.sim_time_ns) // self.sim.step_ns
         if steps > 0:
             self.sim.step(steps)
         if not self._published_truth:
@@ -121,7 +125,7 @@ class RobotRig(Operator):
                           torque=Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2]))),
         )
         for event in self.sim.pop_events():
-            yield "status", self._status(event.stamp_ns, event=event.kind, reason=event.detail)
+            yield "status", self._status(event.stamp_ns + stamp_ns - sim_ns, event=event.kind, reason=event.detail)
         if self.sim.safety_mode != self._mode:
             self._mode = str(self.sim.safety_mode)
             decision = self.sim.last_decision

@@ -7,7 +7,7 @@ operators:
     config: {duration_s: 3.0, width: 32, height: 24}
     inputs: {frame_tick: timer/hz/30, sample_tick: timer/ms/10}
   - id: faulty
-    use: operators.faults:FaultyPassThrough
+    use: tests.operators.faults:FaultyPassThrough
     config: {fail_in: message, after_messages: 10}
     inputs: {signal: source/signal}
     restart: {policy: on-failure, max: 2, backoff_s: 0.1}

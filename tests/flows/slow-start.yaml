@@ -6,7 +6,7 @@ operators:
     config: {duration_s: 1.0, width: 32, height: 24}
     inputs: {frame_tick: timer/hz/30, sample_tick: timer/ms/10}
   - id: slow
-    use: operators.faults:FaultyPassThrough
+    use: tests.operators.faults:FaultyPassThrough
     config: {fail_in: never, setup_delay_s: 30}
     inputs: {signal: source/signal}
     start_timeout_s: 3

@@ -3,7 +3,7 @@ flow: source
 namespace: source
 operators:
   - id: device
-    use: operators.faults:CountingSource
+    use: tests.operators.faults:CountingSource
     config: {count: 40, period_s: 0.002}
   - id: filter
     use: operators.butterworth:ButterworthFilter

@@ -16,7 +16,7 @@ operators:
       encoding: mono8
       frame_id: probe
   - id: echo
-    use: operators.bench:Echo
+    use: tests.operators.bench:Echo
     inputs:
       image: cam/image
 record: {path: "recordings/{flow}.mcap"}

@@ -33,7 +33,7 @@ def test_malformed_yaml_is_located() -> None:
 def test_an_operator_failing_in_setup_stops_the_flow_with_its_traceback() -> None:
     result = run_cli("run", "tests/flows/fault-setup.yaml", "--no-record")
     assert result.returncode == 1
-    banner = "[faulty] --- traceback of operator 'faulty' (operators.faults:FaultyPassThrough) failed in setup"
+    banner = "[faulty] --- traceback of operator 'faulty' (tests.operators.faults:FaultyPassThrough) failed in setup"
     assert banner in result.stderr
     assert "InjectedFault: setup of 'faulty' fails as configured" in result.stderr
     assert "[faulty] failed to start" in result.stderr
@@ -46,7 +46,7 @@ def test_failing_on_a_message_restarts_per_policy_and_the_recording_keeps_everyt
     log = result.stderr
     assert log.count("Traceback (most recent call last)") == 1  # shown once, then named
     assert log.count(
-        "[faulty] failed again with the same error: operators.faults.InjectedFault: message 11 makes 'faulty' fail"
+        "[faulty] failed again with the same error: tests.operators.faults.InjectedFault: message 11 makes 'faulty' fail"
     ) == 2
     assert "[faulty] restarting (restart 2 of 2)" in log
     assert "restart policy exhausted, stopping the flow" in log

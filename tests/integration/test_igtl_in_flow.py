@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -135,3 +136,21 @@ def test_rig_sweep_plus_runs_the_robot_with_images_from_the_server(tmp_path: Pat
     assert [image_index(array_from_image(m)) for m in images] == list(range(12))
     assert (images[0].width, images[0].height, images[0].encoding) == (800, 600, "mono8")
     assert len(list(recording.messages(keys=["rig/robot/wrench"]))) > 50
+
+
+def test_a_wall_flow_merges_a_bridge_with_timer_driven_operators_and_records_both(tmp_path: Path) -> None:
+    port = free_loopback_port()
+    rec = tmp_path / "mixed.mcap"
+    with igtl_server(port, "--count", "12", "--rate-hz", "15"):
+        result = run_cli("run", "tests/flows/igtl-mixed.yaml", "--set", f"us.port={port}", "--record", str(rec))
+    assert result.returncode == 0, result.stderr[-3000:]
+    recording = read_recording(rec)
+    assert recording.metadata["sonoflow.flow"]["clock"] == "wall"  # a device source makes it wall time
+    images = list(recording.messages(keys=["mixed/us/image"]))
+    tones = list(recording.messages(keys=["mixed/tone/signal"]))
+    assert len(images) == 12 and len(tones) >= 100
+    now_ns = time.time_ns()
+    for stream in (images, tones):  # both in ns since the epoch, within the last minutes
+        assert all(0 < now_ns - m.publish_time_ns < 600e9 for m in stream)
+    summary = decode(next(recording.messages(keys=["mixed/sink/summary"])).payload, "sonoflow_msgs/msg/Summary")
+    assert summary.frames == 12 and summary.samples == len(tones)

@@ -327,7 +327,10 @@ def test_the_bridge_sends_rmw_zenoh_attachments_numbered_from_one(ros2_run: dict
 def test_the_clock_carries_the_flow_ticks(ros2_run: dict[str, Any]) -> None:
     clocks = [decode(p, "rosgraph_msgs/msg/Clock").clock for p, _, _ in ros2_run["log"]["recv"]["/clock"]]
     ns = [c.sec * 1_000_000_000 + c.nanosec for c in clocks]
-    assert ns == [i * 10_000_000 for i in range(len(ns))]  # timer/hz/100 from index 0, none lost
+    # A flow with a ROS 2 driver runs in wall time: timer/hz/100 ticks on 10 ms boundaries of the
+    # epoch, every one of them (none lost), starting at the flow's start.
+    assert ns[0] % 10_000_000 == 0 and abs(ns[0] - time.time_ns()) < 3600 * 1_000_000_000
+    assert ns == [ns[0] + i * 10_000_000 for i in range(len(ns))]
     assert ros2_run["recorded"]["rig/robot/clock"] == [p for p, _, _ in ros2_run["log"]["recv"]["/clock"]]
 
 

@@ -34,4 +34,4 @@ def test_replay_through_a_source_is_refused_with_the_reason(tmp_path: Path) -> N
     result = run_cli("replay", str(rec), "--flow", "tests/flows/source.yaml", "--through", "device",
                      "--out", str(tmp_path / "again.mcap"))
     assert result.returncode != 0
-    assert "'device' (operators.faults:CountingSource) is a source that reads a device" in result.stderr
+    assert "'device' (tests.operators.faults:CountingSource) is a source that reads a device" in result.stderr

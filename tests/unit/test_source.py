@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from operators.faults import CountingSource, InjectedFault
+from tests.operators.faults import CountingSource, InjectedFault
 from sonoflow.harness import run_source
 from sonoflow.host import OperatorHost, SourceRunner
 from sonoflow.messages import Sample, header, stamp_ns_of
@@ -41,7 +41,7 @@ def test_source_emitting_on_an_undeclared_port_fails() -> None:
 
 
 def test_runner_refuses_a_plain_operator() -> None:
-    from operators.faults import FaultyPassThrough
+    from tests.operators.faults import FaultyPassThrough
 
     host = OperatorHost(FaultyPassThrough, operator_id="x")
     with pytest.raises(Exception, match="is not a Source"):

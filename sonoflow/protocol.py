@@ -1,0 +1,116 @@
+"""The runtime's own protocol: the keys and records launcher, nodes and recorder exchange.
+
+Everything here lives under ``<namespace>/@...``: Zenoh's wildcards do not match chunks that start
+with ``@``, so a recorder subscribed to ``<namespace>/**`` never records them. Records are small
+typed values with one encoding each, defined once here and used by every process.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import asdict, dataclass, field
+from enum import Enum
+from typing import Any
+
+RECORDER_ID = "_recorder"
+
+
+def alive_key(namespace: str, operator_id: str = "*") -> str:
+    return f"{namespace}/@alive/{operator_id}"
+
+
+def status_key(namespace: str, operator_id: str = "*") -> str:
+    return f"{namespace}/@status/{operator_id}"
+
+
+def control_key(namespace: str, target: str) -> str:
+    """``target`` is an operator id, or ``start`` for the flow-wide start signal."""
+    return f"{namespace}/@ctl/{target}"
+
+
+def ack_key(namespace: str, consumer: str, data_key: str) -> str:
+    """Where ``consumer`` says how far it has handled ``data_key`` (sim-time flow control)."""
+    return f"{namespace}/@ack/{consumer}/{data_key}"
+
+
+def resend_key(namespace: str, consumer: str, data_key: str) -> str:
+    """Where a producer re-sends what a restarted ``consumer`` had not handled yet."""
+    return f"{namespace}/@resend/{consumer}/{data_key}"
+
+
+class Control(Enum):
+    START = "start"
+    STOP = "stop"
+
+    def encode(self) -> bytes:
+        return self.value.encode()
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Control | None:
+        try:
+            return cls(payload.decode(errors="replace"))
+        except ValueError:
+            return None
+
+
+ACK = struct.Struct("<IQI")
+"""producer instance, sequence handled through, consumer instance."""
+
+
+@dataclass(frozen=True)
+class Ack:
+    """``consumer_instance`` of a consumer has handled every message of ``producer_instance`` up to
+    ``sequence`` (0: nothing yet; an instance above 0 saying 0 asks for a re-send)."""
+
+    producer_instance: int
+    sequence: int
+    consumer_instance: int
+
+    def encode(self) -> bytes:
+        return ACK.pack(self.producer_instance, self.sequence, self.consumer_instance)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Ack | None:
+        if len(payload) != ACK.size:
+            return None
+        return cls(*ACK.unpack(payload))
+
+
+@dataclass
+class Status:
+    """What an operator (or the recorder) reports about itself twice a second."""
+
+    id: str
+    state: str
+    instance: int = 0
+    received: int = 0
+    emitted: int = 0
+    in_by_port: dict[str, int] = field(default_factory=dict)
+    out_by_port: dict[str, int] = field(default_factory=dict)
+    missed: int = 0
+    dropped_by_key: dict[str, int] = field(default_factory=dict)
+    undecodable: dict[str, int] = field(default_factory=dict)
+    waiting_for: str = ""
+    """Sim time: who this operator waits on (a consumer's acknowledgement, an input), if anyone."""
+    queue: int = 0
+    error: str | None = None
+
+    @property
+    def dropped(self) -> int:
+        return sum(self.dropped_by_key.values())
+
+    def encode(self) -> bytes:
+        """JSON, with the totals tools read (``in``, ``out``, ``dropped``) beside the fields."""
+        data = asdict(self)
+        data.update({"in": self.received, "out": self.emitted, "dropped": self.dropped})
+        return json.dumps(data).encode()
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Status | None:
+        try:
+            data: Any = json.loads(payload)
+            fields = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
+            return cls(**fields)
+        except (ValueError, TypeError, AttributeError):
+            return None
