@@ -2,7 +2,7 @@
 
 Prints one table; every row is measured in this run, on this machine, side by side with bare
 ``stepSimulation`` of the same KUKA iiwa model, so a loaded machine slows all rows alike.
-Each row is the median of ``--repeats`` runs of ``--steps`` physics steps.
+Each row is the median of ``--repeats`` runs of ``--steps`` physics steps, the rows interleaved.
 
     python benchmarks/bench_rig_physics.py [--steps 2000] [--repeats 3]
 """
@@ -35,8 +35,15 @@ from simrig.tissue_contact import (
 Timed = Callable[[], float]  # runs the case once, returns the wall seconds of its stepping
 
 
-def median_of(run: Timed, repeats: int) -> float:
-    return statistics.median(run() for _ in range(repeats))
+def cpu_model() -> str:
+    """Model name and core count from /proc/cpuinfo, so figures from different machines are not confused."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            lines = handle.read().splitlines()
+        name = next(line.split(":", 1)[1].strip() for line in lines if line.startswith("model name"))
+        return f"{name}, {sum(line.startswith('processor') for line in lines)} cores"
+    except (OSError, StopIteration):
+        return "unknown"
 
 
 def bare_physics(steps: int) -> Timed:
@@ -57,11 +64,12 @@ def bare_physics(steps: int) -> Timed:
     return run
 
 
-def rig(steps: int, surface: TissueSurface | None, force_n: float, sweep: SweepConfig | None) -> Timed:
+def rig(steps: int, surface: TissueSurface | None, force_n: float, sweep: SweepConfig | None,
+        config: RigConfig | None = None) -> Timed:
     """A fresh rig per run (construction not timed), one command and one step per ms."""
 
     def run() -> float:
-        with RobotSim(RigConfig(), surface) as sim:
+        with RobotSim(config or RigConfig(), surface) as sim:
             start = time.perf_counter()
             for _ in range(steps):
                 t = sim.sim_time_ns
@@ -103,6 +111,10 @@ def main() -> None:
         ("rig: physics + controller, free air", rig(steps, None, 0.0, None)),
         ("rig: + contact, flat 20 mm at 10 N", rig(steps, FlatTissue(0.02), 10.0, None)),
         ("rig: + contact, bump phantom sweep 20 mm/s", rig(steps, BumpTissue(), 10.0, SweepConfig(length_m=0.2))),
+        ("rig: bump sweep, realistic ATI Gamma + back", rig(steps, BumpTissue(), 10.0, SweepConfig(length_m=0.2),
+                                                              RigConfig.realistic("ati_gamma"))),
+        ("rig: bump sweep, realistic iiwa estimate + back", rig(steps, BumpTissue(), 10.0, SweepConfig(length_m=0.2),
+                                                                  RigConfig.realistic("iiwa_torque"))),
         ("contact model alone (Python, per call)", contact_only(steps, BumpTissue())),
     ]
     if not args.no_patient:
@@ -116,13 +128,21 @@ def main() -> None:
             grid_s = time.perf_counter() - start
             name = f"rig: + contact, Patient sweep (grid built in {grid_s:.1f} s)"
             rows.append((name, rig(steps, grid, 10.0, SweepConfig(length_m=0.2))))
+            rows.append(("rig: Patient sweep, realistic ATI Gamma + back",
+                         rig(steps, grid, 10.0, SweepConfig(length_m=0.2), RigConfig.realistic("ati_gamma"))))
 
     sim_s = steps / 1000.0
-    print(f"{steps} physics steps at 1 kHz ({sim_s:.1f} s simulated), median of {repeats}")
+    print(f"CPU: {cpu_model()}")
+    print(f"{steps} physics steps at 1 kHz ({sim_s:.1f} s simulated), median of {repeats} rounds; each round "
+          "runs every row once, so a machine whose load changes slows all rows alike")
+    walls: list[list[float]] = [[] for _ in rows]
+    for _ in range(repeats):
+        for k, (_, run) in enumerate(rows):
+            walls[k].append(run())
     print(f"{'case':58s} {'us/step':>9s} {'x real time':>12s} {'vs bare':>8s}")
     bare_us = None
-    for name, run in rows:
-        wall = median_of(run, repeats)
+    for (name, _), samples in zip(rows, walls, strict=True):
+        wall = statistics.median(samples)
         us = wall / steps * 1e6
         bare_us = us if bare_us is None else bare_us
         print(f"{name:58s} {us:9.1f} {sim_s / wall:12.2f} {us / bare_us:8.1f}")

@@ -70,13 +70,33 @@ def smooth_profile(rng: np.random.Generator, correlation_m: float, y0_m: float =
     return ys, np.asarray(smooth / std if std > 0 else smooth, dtype=np.float64)
 
 
+def patchy_profile(rng: np.random.Generator, correlation_m: float, y0_m: float = _PROFILE_Y0_M,
+                   y1_m: float = _PROFILE_Y1_M, step_m: float = _PROFILE_STEP_M) -> tuple[FloatArray, FloatArray]:
+    """A zero-mean, unit-variance profile with an *exponential* correlation ``exp(-|dy| / L)``
+    (a stationary Ornstein-Uhlenbeck process along y), tabulated as ``(y_grid, values)``.
+
+    Why not :func:`smooth_profile` for the gel: gel lies in patches with edges (a blob squeezed out
+    under the probe, thinned and dried strips), and an exponentially correlated (Markov) field has
+    such edges, with a spectrum falling as ``1/k^2``; a Gaussian-correlated field is infinitely
+    smooth and would put no friction change at all at the scale of one vertebra (30-40 mm)."""
+    ys = np.arange(y0_m, y1_m + step_m / 2, step_m)
+    a = math.exp(-step_m / correlation_m)
+    drive = rng.standard_normal(ys.size) * math.sqrt(1.0 - a * a)
+    values = np.empty(ys.size)
+    values[0] = rng.standard_normal()
+    for k in range(1, ys.size):
+        values[k] = a * values[k - 1] + drive[k]
+    return ys, np.asarray(values, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class GelFriction:
     """Stick-slip gel friction; see the module docstring for sources and ranges.
 
     The kinetic coefficient is ``kinetic_wet + (kinetic_dry - kinetic_wet) * dryness(y)`` with
     ``dryness = clip(dryness_mean + dryness_trend * y / 0.2 m + dryness_std * profile(y), 0, 1)``:
-    gel spread at the start thins further up the back.  Static = ``static_ratio`` x kinetic.
+    gel spread at the start thins further up the back; ``profile`` is patchy (exponentially
+    correlated over ``correlation_m``, :func:`patchy_profile`).  Static = ``static_ratio`` x kinetic.
     """
 
     enabled: bool = True
@@ -86,7 +106,7 @@ class GelFriction:
     dryness_mean: float = 0.3
     dryness_trend: float = 0.2  # per 200 mm cranially
     dryness_std: float = 0.2
-    correlation_m: float = 0.015
+    correlation_m: float = 0.020
     skin_stiffness_n_per_m: float = 1000.0
     skin_mass_kg: float = 0.03
     skin_damping_ratio: float = 0.2
@@ -245,9 +265,11 @@ class TissueState:
         self.realism = realism
         self.t_s = 0.0
         self.dt_s = 0.001
+        self._decay = -1.0  # set by begin_step from dt and tau
+        self._kick = 0.0
         fr, st, br, ve = realism.friction, realism.stiffness, realism.breathing, realism.viscoelastic
         # Draw order is fixed whatever is enabled, so toggling one mechanism leaves the others' fields.
-        ys, dry_profile = smooth_profile(rng, fr.correlation_m)
+        ys, dry_profile = patchy_profile(rng, fr.correlation_m)
         _, stiff_profile = smooth_profile(rng, st.correlation_m)
         self._breath_phase = float(rng.uniform(0.0, 2.0 * math.pi))
         self._ys = ys
@@ -268,9 +290,11 @@ class TissueState:
             self._nx = round(0.10 / ve.cell_m)  # x in [-0.05, 0.05)
             self._ny = round((_PROFILE_Y1_M - _PROFILE_Y0_M) / ve.cell_m)
             size = self._nx * self._ny
-            self._memory = np.zeros(size)  # the decaying part h of the pressure (Pa)
-            self._elastic = np.zeros(size)  # elastic pressure at the last update (Pa)
-            self._touched = np.full(size, -np.inf)  # time of the last update (s)
+            # per cell: the decaying part h of the pressure (Pa), the elastic pressure at the last
+            # update (Pa) and the time of that update (s); one row per cell, one gather per step
+            self._cells = np.zeros((size, 3))
+            self._cells[:, 2] = -np.inf
+            self._size = size
             self._beta = ve.beta
             self._tau = ve.relaxation_time_s
 
@@ -278,7 +302,11 @@ class TissueState:
 
     def begin_step(self, t_s: float, dt_s: float) -> None:
         self.t_s = t_s
-        self.dt_s = dt_s
+        if dt_s != self.dt_s or self._decay < 0.0:
+            self.dt_s = dt_s
+            if self.viscoelastic_enabled:
+                self._decay = math.exp(-dt_s / self._tau)
+                self._kick = self._beta * math.exp(-0.5 * dt_s / self._tau)
 
     # ------------------------------------------------------------------ fields
 
@@ -305,25 +333,21 @@ class TissueState:
         probe had left it): its elastic pressure dropped to 0 then, and its memory has decayed
         since, exactly, from that moment.
         """
-        ix = np.clip(((x_m + 0.05) / self._cell).astype(np.int64), 0, self._nx - 1)
-        iy = np.clip(((y_m - _PROFILE_Y0_M) / self._cell).astype(np.int64), 0, self._ny - 1)
-        cells = ix * self._ny + iy
-        memory = self._memory[cells]
-        previous = self._elastic[cells]
-        since = self.t_s - self._touched[cells]
+        ix = ((x_m + 0.05) / self._cell).astype(np.int64)
+        iy = ((y_m - _PROFILE_Y0_M) / self._cell).astype(np.int64)
+        cells = np.clip(ix * self._ny + iy, 0, self._size - 1)  # the face stays well inside the grid
+        memory, previous, touched = self._cells[cells].T
+        since = self.t_s - touched
         dt = self.dt_s
         away = since > 1.5 * dt  # not under the probe last step
         if away.any():
-            # unloaded at (last + dt): jump by -beta * previous, then decay until one step ago
-            gap = np.maximum(since - dt, 0.0)
-            left = np.where(away, (memory - self._beta * previous) * np.exp(-gap / self._tau), memory)
-            memory = np.where(np.isfinite(since), left, 0.0)
+            # unloaded at (last + dt): jump by -beta * previous, then decay until one step ago;
+            # a cell never touched (since = inf) has memory and previous 0 and stays so
+            gap = np.where(away, since - dt, 0.0)
+            memory = np.where(away, (memory - self._beta * previous) * np.exp(-gap / self._tau), memory)
             previous = np.where(away, 0.0, previous)
-        decay = math.exp(-dt / self._tau)
-        memory = decay * memory + self._beta * (elastic_pa - previous) * math.exp(-0.5 * dt / self._tau)
-        self._memory[cells] = memory
-        self._elastic[cells] = elastic_pa
-        self._touched[cells] = self.t_s
+        memory = self._decay * memory + self._kick * (elastic_pa - previous)
+        self._cells[cells] = np.stack([memory, elastic_pa, np.full(cells.shape, self.t_s)], axis=1)
         return np.asarray(memory, dtype=np.float64)
 
     def friction_force_n(self, vx: float, vy: float, normal_n: float, y_m: float) -> tuple[float, float]:
