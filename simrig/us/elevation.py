@@ -40,8 +40,26 @@ _LINE_STRIDE = 4
 #: ... and every this many samples in depth: a side slice's bone within this of the centre's
 #: counts as the same (below the axial resolution), so only real differences mix.
 _DEPTH_STRIDE = 2
+#: How far below the centre slice's deepest bone the side slices are searched.
+_SIDE_REACH_M = 0.010
 #: Display depth per physical depth for lines whose centre slice meets no bone (c0 / soft tissue).
 _SOFT_DISPLAY_RATIO = 1540.0 / 1560.0
+
+
+def _side_layout(
+    line_support_m: FloatArray, n_lines: int, probe: ProbeGeometry
+) -> tuple[NDArray[np.intp], FloatArray, NDArray[np.bool_]]:
+    """Side-slice lookup layout: the coarse lines, the depths (every ``_DEPTH_STRIDE``-th
+    undeformed sample centre) and which (line, depth) are looked up: to ``_SIDE_REACH_M``
+    below the line's own first bone (all of the support without one), since a side slice a
+    millimetre or two away meets the same bone, not one far deeper."""
+    du = probe.sample_spacing_m
+    coarse = np.unique(np.r_[np.arange(0, n_lines, _LINE_STRIDE), n_lines - 1])
+    centres = (np.arange(0, round(SUPPORT_DEPTH_M / du), _DEPTH_STRIDE) + 0.5) * du  # a subset of the centre's
+    own = line_support_m[coarse]
+    reach = np.where(own < SUPPORT_DEPTH_M, np.minimum(own + _SIDE_REACH_M, SUPPORT_DEPTH_M), SUPPORT_DEPTH_M)
+    return (np.asarray(coarse, dtype=np.intp), np.asarray(centres, dtype=np.float64),
+            np.asarray(centres[None, :] < reach[:, None]))
 
 
 def side_slice_points(
@@ -52,42 +70,40 @@ def side_slice_points(
     line_support_m: FloatArray,
     probe: ProbeGeometry,
 ) -> tuple[Float32Array, Float32Array, Float32Array]:
-    """Where the side slices are looked up: every ``_LINE_STRIDE``-th line (and the last), every
-    ``_DEPTH_STRIDE``-th undeformed sample to the support depth, offset ``+-sqrt(3) sigma`` across
-    the slice; flat ``(x, y, z)`` in the order :func:`side_slice_bone_depths_m` reads them.
-    ``line_support_m`` (per line: the depth of its first bone, or more) sets ``sigma``."""
-    n_lines = origins.shape[0]
-    du = probe.sample_spacing_m
-    coarse = _side_lines(n_lines)
+    """Where the side slices are looked up (:func:`_side_layout`), offset ``+-sqrt(3) sigma``
+    across the slice; flat ``(x, y, z)`` in the order :func:`side_slice_bone_depths_m` reads
+    them.  ``line_support_m`` (per line: the depth of its first bone, or the support depth)
+    sets ``sigma`` and the reach."""
+    coarse, centres, mask = _side_layout(line_support_m, origins.shape[0], probe)
     y_axis = _as_matrix(world_from_probe)[:3, 1]
-    centres = (np.arange(0, round(SUPPORT_DEPTH_M / du), _DEPTH_STRIDE) + 0.5) * du  # a subset of the centre's
     sigma = elevation_sigma_m(np.minimum(line_support_m[coarse], SUPPORT_DEPTH_M), probe)
     parts: list[list[Float32Array]] = [[], [], []]
     for node in SIDE_NODES:
         shifted = origins[coarse] + (node * sigma)[:, None] * y_axis[None, :]
         for c, v in enumerate(_points(shifted, dirs[coarse], gap_m[coarse, None] + centres[None, :])):
-            parts[c].append(v.ravel())
+            parts[c].append(v[mask])
     x, y, z = (np.concatenate(p) for p in parts)
     return x, y, z
 
 
-def _side_lines(n_lines: int) -> NDArray[np.intp]:
-    return np.unique(np.r_[np.arange(0, n_lines, _LINE_STRIDE), n_lines - 1])
-
-
-def side_slice_bone_depths_m(labels: NDArray[np.int8], n_lines: int, tissues: tuple[Tissue, ...],
-                             probe: ProbeGeometry) -> FloatArray:
+def side_slice_bone_depths_m(
+    labels: NDArray[np.int8], line_support_m: FloatArray, tissues: tuple[Tissue, ...], probe: ProbeGeometry
+) -> FloatArray:
     """Undeformed depth below the skin of the first bone in each side slice, ``(2, n_lines)``
-    (inf: none within the support depth), from the labels at :func:`side_slice_points`."""
+    (inf: none within reach), from the labels at :func:`side_slice_points` (same arguments)."""
     du = probe.sample_spacing_m
-    coarse = _side_lines(n_lines)
+    n_lines = line_support_m.size
+    coarse, _, mask = _side_layout(line_support_m, n_lines, probe)
     bones = np.array([t.is_bone for t in tissues])
-    lab = _checked_labels(np.asarray(labels), tissues, "medium.tissue_labels_xyz").reshape(2, coarse.size, -1)
+    found = bones[_checked_labels(np.asarray(labels), tissues, "medium.tissue_labels_xyz")]
+    bone_grid = np.zeros((2, *mask.shape), dtype=bool)
+    bone_grid[0][mask] = found[: found.size // 2]
+    bone_grid[1][mask] = found[found.size // 2 :]
     out = np.empty((2, n_lines))
     x_coarse = coarse.astype(np.float64)
     x_all = np.arange(n_lines, dtype=np.float64)
     for j in range(2):
-        bone = bones[lab[j]]
+        bone = bone_grid[j]
         depth = np.where(bone.any(axis=1), np.argmax(bone, axis=1) * (_DEPTH_STRIDE * du), np.inf)
         depth = np.maximum(depth, du)
         # Between two coarse lines with bone: linear; else the nearer coarse line's value.

@@ -232,10 +232,16 @@ def undeformed_labels(
         support = coarse_support_m(coarse, medium.tissues, n_lines, du)
         return side_slice_points(world_from_probe, origins, dirs, gap_m, support, probe)
 
-    grid, side_labels = grid_labels(medium, origins, dirs, gap_m, centres_m, side)
+    support: list[FloatArray] = []
+
+    def side_and_keep(coarse: LabelArray) -> tuple[Float32Array, Float32Array, Float32Array] | None:
+        support.append(coarse_support_m(coarse, medium.tissues, n_lines, du))
+        return side(coarse)
+
+    grid, side_labels = grid_labels(medium, origins, dirs, gap_m, centres_m, side_and_keep)
     if side_labels is None:
         return grid, None
-    return grid, side_slice_bone_depths_m(side_labels, n_lines, medium.tissues, probe)
+    return grid, side_slice_bone_depths_m(side_labels, support[0], medium.tissues, probe)
 
 
 def scanline_properties(
