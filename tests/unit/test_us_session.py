@@ -22,6 +22,8 @@ from simrig.ultrasound import (
     scanline_properties,
     time_gain,
 )
+from simrig.us.geometry import _world_lines
+from simrig.us.properties import line_coupling
 from sonoflow.harness import run_operator
 from sonoflow.messages import Vector3, Wrench, WrenchStamped, header
 
@@ -68,19 +70,23 @@ def test_two_sessions_of_one_subject_differ_in_gain_and_one_session_repeats() ->
 def test_coupling_loss_is_independent_of_the_anatomy_below() -> None:
     patient = Patient.from_seed(9, bmi=30.0)
     truth = patient.ground_truth()
-    ys = np.linspace(truth["spinous_y_m"]["L5"], truth["spinous_y_m"]["L1"], 60)
+    ys = np.linspace(truth["spinous_y_m"]["L5"], truth["spinous_y_m"]["L1"], 150)
     probe = replace(LINEAR, gel_dryness=0.8, gel_seed=3)
     loss, over_bone = [], []
     for y in ys:
-        props = scanline_properties(patient, probe_pose(patient, float(y)), probe, force_n=5.0)
-        assert props.coupling is not None
-        loss.append(float(np.mean(20.0 * np.log10(props.coupling))))
+        origins, dirs, _ = _world_lines(probe_pose(patient, float(y)), probe)
+        amp = line_coupling(patient, origins, dirs, np.zeros(probe.n_lines), 5.0, probe)
+        loss.append(float(np.mean(20.0 * np.log10(amp))))
         over_bone.append(patient.vertebra_at(0.0, float(y))[0])
     loss_a = np.array(loss)
     assert loss_a.min() < -3.0  # dry patches cost signal somewhere along the sweep ...
     assert abs(np.corrcoef(loss_a, np.array(over_bone, float))[0, 1]) < 0.4  # ... not where the bones are
-    fresh = scanline_properties(patient, probe_pose(patient, float(ys[0])), LINEAR, force_n=5.0)
-    assert fresh.coupling is not None and np.mean(20.0 * np.log10(fresh.coupling)) > -1.0
+    # The frame's lines carry it; fresh gel costs (almost) nothing.
+    pose = probe_pose(patient, float(ys[int(np.argmin(loss_a))]))
+    dry = scanline_properties(patient, pose, probe, force_n=5.0)
+    fresh = scanline_properties(patient, pose, LINEAR, force_n=5.0)
+    assert dry.coupling is not None and fresh.coupling is not None
+    assert np.mean(20.0 * np.log10(dry.coupling)) < -3.0 < -1.0 < np.mean(20.0 * np.log10(fresh.coupling))
 
 
 def test_a_gel_film_fades_the_signal_smoothly_and_a_tilt_costs_transmission() -> None:
