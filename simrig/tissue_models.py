@@ -261,8 +261,12 @@ class TissueState:
     friction force.
     """
 
+    SYNC_STEPS = 5
+
     def __init__(self, realism: TissueRealism, rng: np.random.Generator) -> None:
         self.realism = realism
+        self._samples: tuple[FloatArray, FloatArray, NDArray[np.int64]] | None = None
+        self._since_sync = 0
         self.t_s = 0.0
         self.dt_s = 0.001
         self._decay = -1.0  # set by begin_step from dt and tau
@@ -331,8 +335,19 @@ class TissueState:
 
         A cell last updated more than one step ago was unloaded right after that update (the
         probe had left it): its elastic pressure dropped to 0 then, and its memory has decayed
-        since, exactly, from that moment.
+        since, exactly, from that moment.  The cell table is synchronised every
+        ``SYNC_STEPS`` steps; in between each face sample integrates its own memory (the probe
+        moves 0.1 mm in 5 ms at 20 mm/s, a tenth of a cell), which saves most of the cost.
         """
+        samples = self._samples
+        if samples is not None and self._since_sync < self.SYNC_STEPS and samples[0].shape == elastic_pa.shape:
+            memory = self._decay * samples[0] + self._kick * (elastic_pa - samples[1])
+            self._samples = (memory, elastic_pa, samples[2])
+            self._since_sync += 1
+            return memory
+        if samples is not None:  # write the samples' state back, as of the previous step
+            mem, ela, cells_then = samples
+            self._cells[cells_then] = np.stack([mem, ela, np.full(mem.shape, self.t_s - self.dt_s)], axis=1)
         ix = ((x_m + 0.05) / self._cell).astype(np.int64)
         iy = ((y_m - _PROFILE_Y0_M) / self._cell).astype(np.int64)
         cells = np.clip(ix * self._ny + iy, 0, self._size - 1)  # the face stays well inside the grid
@@ -348,6 +363,8 @@ class TissueState:
             previous = np.where(away, 0.0, previous)
         memory = self._decay * memory + self._kick * (elastic_pa - previous)
         self._cells[cells] = np.stack([memory, elastic_pa, np.full(cells.shape, self.t_s)], axis=1)
+        self._samples = (memory, elastic_pa, cells)
+        self._since_sync = 1
         return np.asarray(memory, dtype=np.float64)
 
     def friction_force_n(self, vx: float, vy: float, normal_n: float, y_m: float) -> tuple[float, float]:
@@ -359,5 +376,10 @@ class TissueState:
         return -fx, -fy
 
     def release(self) -> None:
+        """Out of contact: the skin springs back, the tissue under the face keeps its memory."""
         if self.skin is not None:
             self.skin.release()
+        if self._samples is not None:
+            mem, ela, cells = self._samples
+            self._cells[cells] = np.stack([mem, ela, np.full(mem.shape, self.t_s - self.dt_s)], axis=1)
+            self._samples = None
