@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test lint bench clean
+.PHONY: setup run test quick lint bench clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -24,6 +24,9 @@ lint: setup
 test: lint
 	$(VENV)/bin/pytest
 
+quick: setup   # the fast loop: no test that starts flows, processes or the physics
+	$(VENV)/bin/pytest -m "not slow"
+
 bench: setup
 	$(PY) benchmarks/bench_hop_latency.py
 	$(PY) benchmarks/bench_sustained.py
@@ -32,6 +35,7 @@ bench: setup
 	$(PY) benchmarks/bench_us_emulator.py
 	$(PY) benchmarks/bench_rig_physics.py
 	$(PY) benchmarks/bench_rig_realtime.py
+	$(PY) benchmarks/bench_startup.py
 	$(PY) benchmarks/bench_igtl_in.py
 	$(PY) benchmarks/bench_video_capture.py
 

@@ -37,3 +37,19 @@ def payloads_by_key(path: Path) -> dict[str, list[bytes]]:
 @pytest.fixture
 def repo() -> Path:
     return REPO
+
+
+_STARTS_PROCESSES = ("run_cli(", "sonoflow_cmd(", "subprocess.Popen(", "RobotSim(")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Tests in a module that starts flows, processes or the physics take seconds each: they are
+    ``slow``, so ``pytest -m "not slow"`` is the quick loop (``make test`` and CI run everything)."""
+    heavy: dict[Path, bool] = {}
+    for item in items:
+        path = Path(str(item.fspath))
+        if path not in heavy:
+            text = path.read_text(encoding="utf-8")
+            heavy[path] = path.name != "conftest.py" and any(s in text for s in _STARTS_PROCESSES)
+        if heavy[path]:
+            item.add_marker(pytest.mark.slow)

@@ -118,10 +118,10 @@ def test_in_wall_time_a_frozen_planner_makes_the_robot_hold_within_100_ms(tmp_pa
         planner = _launcher_child(proc.pid, "planner")
         frozen_ns = time.time_ns()
         os.kill(planner, signal.SIGSTOP)
-        try:
-            deadline = time.monotonic() + 10
+        try:  # the robot may lag the wall clock on a slow machine: its own stamps say when it held
+            deadline = time.monotonic() + 60
             while not any(mode == "hold" and stamp >= frozen_ns for stamp, mode, _ in statuses):
-                assert time.monotonic() < deadline, f"no hold within 10 s: {statuses}"
+                assert time.monotonic() < deadline, f"no hold within 60 s: {statuses}"
                 time.sleep(0.01)
         finally:
             os.kill(planner, signal.SIGCONT)
@@ -130,6 +130,7 @@ def test_in_wall_time_a_frozen_planner_makes_the_robot_hold_within_100_ms(tmp_pa
             session.close()
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
-    hold_ns = next(stamp for stamp, mode, _ in statuses if mode == "hold" and stamp >= frozen_ns)
-    print(f"robot hold {(hold_ns - frozen_ns) / 1e6:.1f} ms after SIGSTOP of the planner (robot's clock)")
+    hold_ns, seen_ns = next((stamp, seen) for stamp, mode, seen in statuses if mode == "hold" and stamp >= frozen_ns)
+    print(f"robot hold {(hold_ns - frozen_ns) / 1e6:.1f} ms after SIGSTOP of the planner (robot's clock); "
+          f"seen here {(seen_ns - frozen_ns) / 1e6:.1f} ms after it")
     assert hold_ns - frozen_ns <= 100_000_000, err[-2000:]
