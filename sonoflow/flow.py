@@ -16,7 +16,7 @@ import re
 import string
 import types
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, Union, get_args, get_origin
@@ -798,6 +798,32 @@ def parse_flow(
     return _build(text, source=source, path=None, seed=seed, overrides=overrides, clock=clock)
 
 
+@dataclass
+class _Draft:
+    """What the steps of ``_build`` learn about a flow, one rule each, reporting into ``problems``."""
+
+    problems: _Problems
+    root: Any = None
+    data: dict[str, Any] = field(default_factory=dict)
+    top: _FlowModel | None = None
+    record_model: _RecordModel | None = None
+    models: dict[int, _OperatorModel] = field(default_factory=dict)
+    known_ids: list[str] = field(default_factory=list)
+    name: str = "flow"
+    namespace: str = "flow"
+    seed: int = 0
+    by_op: dict[str, list[_Override]] = field(default_factory=dict)
+    unloaded: dict[str, _OperatorModel] = field(default_factory=dict)
+    classes: dict[str, type[Operator]] = field(default_factory=dict)
+    in_types: dict[str, dict[str, str]] = field(default_factory=dict)
+    out_types: dict[str, dict[str, str]] = field(default_factory=dict)
+    configs: dict[str, tuple[BaseModel, dict[str, Any]]] = field(default_factory=dict)
+    output_keys: dict[str, dict[str, str]] = field(default_factory=dict)
+    key_owner: dict[str, tuple[str, str]] = field(default_factory=dict)
+    input_specs: dict[str, dict[str, InputSpec]] = field(default_factory=dict)
+    external_keys: list[str] = field(default_factory=list)
+
+
 def _build(
     text: str,
     *,
@@ -808,224 +834,224 @@ def _build(
     clock: Clock | None = None,
     only: str | None = None,
 ) -> Flow:
-    problems = _Problems(source)
-    root = _read_yaml(text, problems)
-    problems.raise_if_any()
-    problems.root = root
-    if not isinstance(root, CommentedMap):
-        what = "an empty file" if root is None else _yaml_type(_plain(root))
-        problems.add(1, 1, "", f"a flow must be a mapping with 'flow' and 'operators', got {what}")
-        problems.raise_if_any()
-    data = _plain(root)
+    """Check a flow rule by rule; every problem found is raised at once, located."""
+    d = _Draft(_Problems(source))
+    _read_document(d, text)
+    _check_top(d, seed)
+    _check_operators(d)
+    _check_overrides(d, overrides)
+    _import_operators(d, only)
+    _assign_output_keys(d)
+    _wire_inputs(d)
+    record = _resolve_record(d.record_model, name=d.name, seed=d.seed, output_keys=d.output_keys,
+                             external_keys=d.external_keys, problems=d.problems, lenient=only is not None)
+    d.problems.raise_if_any()
+    return _assemble(d, record, path=path, text=text, clock=clock, overrides=overrides)
+
+
+def _read_document(d: _Draft, text: str) -> None:
+    """YAML with positions; it must be a mapping."""
+    d.root = _read_yaml(text, d.problems)
+    d.problems.raise_if_any()
+    d.problems.root = d.root
+    if not isinstance(d.root, CommentedMap):
+        what = "an empty file" if d.root is None else _yaml_type(_plain(d.root))
+        d.problems.add(1, 1, "", f"a flow must be a mapping with 'flow' and 'operators', got {what}")
+        d.problems.raise_if_any()
+    d.data = _plain(d.root)
+
+
+def _check_top(d: _Draft, seed: int | None) -> None:
+    """The top-level fields, the seed, name and namespace."""
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
-        problems.add_unplaced(f"--seed {seed!r}: the seed must be an integer >= 0")
+        d.problems.add_unplaced(f"--seed {seed!r}: the seed must be an integer >= 0")
+    d.top = _validate(_FlowModel, d.data, d.problems, (), dict_fields=("record",))
+    d.record_model = d.top.record if d.top else None
+    if d.top is None and isinstance(d.data.get("record"), dict):
+        d.record_model = _validate(_RecordModel, d.data["record"], None, ())
+    d.name = d.top.flow if d.top else str(d.data.get("flow", "flow"))
+    d.namespace = (d.top.namespace or d.top.flow) if d.top else d.name
+    d.seed = seed if seed is not None else (d.top.seed if d.top else 0)
 
-    top = _validate(_FlowModel, data, problems, (), dict_fields=("record",))
-    record_model = top.record if top else None
-    if top is None and isinstance(data.get("record"), dict):
-        record_model = _validate(_RecordModel, data["record"], None, ())
 
-    # Operators are checked one by one, so a broken one does not hide the others' problems.
-    raw_ops = data.get("operators")
-    models: dict[int, _OperatorModel] = {}
-    known_ids: list[str] = []
+def _check_operators(d: _Draft) -> None:
+    """Each operator entry on its own, so a broken one does not hide the others' problems."""
+    raw_ops = d.data.get("operators")
     first_index: dict[str, int] = {}
     for index, raw in enumerate(raw_ops if isinstance(raw_ops, list) else []):
         op_id = raw.get("id") if isinstance(raw, dict) else None
         if isinstance(op_id, str) and op_id in first_index:
-            first_line = _locate(root, ("operators", first_index[op_id], "id"))[0]
-            problems.at(
-                ("operators", index, "id"),
-                f"duplicate operator id {op_id!r} (first at line {first_line})",
-            )
+            first_line = _locate(d.root, ("operators", first_index[op_id], "id"))[0]
+            d.problems.at(("operators", index, "id"), f"duplicate operator id {op_id!r} (first at line {first_line})")
             continue
         if isinstance(op_id, str):
             first_index[op_id] = index
-            known_ids.append(op_id)
+            d.known_ids.append(op_id)
         model = _validate(
-            _OperatorModel, raw, problems, ("operators", index), dict_fields=("inputs", "outputs", "restart")
+            _OperatorModel, raw, d.problems, ("operators", index), dict_fields=("inputs", "outputs", "restart")
         )
         if model is not None:
-            models[index] = model
+            d.models[index] = model
 
-    name = top.flow if top else str(data.get("flow", "flow"))
-    namespace = (top.namespace or top.flow) if top else name
-    flow_seed = seed if seed is not None else (top.seed if top else 0)
 
-    parsed_overrides = _parse_overrides(overrides, problems)
-    by_op: dict[str, list[_Override]] = {}
-    for override in parsed_overrides:
-        if override.operator not in known_ids:
-            problems.add_unplaced(
-                f"--set {override.text}: no operator {override.operator!r} in flow {name!r}"
-                + _suggest(override.operator, known_ids)
+def _check_overrides(d: _Draft, overrides: Sequence[str]) -> None:
+    """``--set OP.KEY=VALUE``: parsed, and grouped by an operator that exists."""
+    for override in _parse_overrides(overrides, d.problems):
+        if override.operator not in d.known_ids:
+            d.problems.add_unplaced(
+                f"--set {override.text}: no operator {override.operator!r} in flow {d.name!r}"
+                + _suggest(override.operator, d.known_ids)
             )
-        by_op.setdefault(override.operator, []).append(override)
+        d.by_op.setdefault(override.operator, []).append(override)
 
-    # Classes, configs and output keys.
-    classes: dict[str, type[Operator]] = {}
-    in_types: dict[str, dict[str, str]] = {}
-    out_types: dict[str, dict[str, str]] = {}
-    configs: dict[str, tuple[BaseModel, dict[str, Any]]] = {}
-    unloaded: dict[str, _OperatorModel] = {}
-    for index, model in models.items():
+
+def _import_operators(d: _Draft, only: str | None) -> None:
+    """Each operator's class, port types and config (overrides applied); with ``only``, that one."""
+    for index, model in d.models.items():
         op_loc: Loc = ("operators", index)
         if only is not None and model.id != only:
-            unloaded[model.id] = model
+            d.unloaded[model.id] = model
             continue
         cls, why = _load_class(model.use)
         if cls is None:
-            problems.at((*op_loc, "use"), why)
+            d.problems.at((*op_loc, "use"), why)
             continue
         ins, why_in = _port_types(cls, cls.inputs)
         outs, why_out = _port_types(cls, cls.outputs)
         if why_in or why_out:
-            problems.at((*op_loc, "use"), why_in or why_out)
+            d.problems.at((*op_loc, "use"), why_in or why_out)
             continue
-        classes[model.id], in_types[model.id], out_types[model.id] = cls, ins, outs
+        d.classes[model.id], d.in_types[model.id], d.out_types[model.id] = cls, ins, outs
         raw_config = copy.deepcopy(model.config)
-        op_overrides = by_op.get(model.id, [])
+        op_overrides = d.by_op.get(model.id, [])
         for override in op_overrides:
             why = _apply_override(raw_config, override)
             if why:
-                problems.add_unplaced(why)
+                d.problems.add_unplaced(why)
 
         def note(loc: Loc, _ovs: list[_Override] = op_overrides) -> str:
-            hits = [
-                o.text
-                for o in _ovs
-                if o.path[: len(loc)] == loc[: len(o.path)]  # same field, or one inside the other
-            ]
+            hits = [o.text for o in _ovs if o.path[: len(loc)] == loc[: len(o.path)]]  # same field, or nested
             return f" (from --set {hits[-1]})" if hits else ""
 
         try:
-            configs[model.id] = (cls.Config.model_validate(raw_config), raw_config)
+            d.configs[model.id] = (cls.Config.model_validate(raw_config), raw_config)
         except ValidationError as exc:
-            problems.validation(exc, cls.Config, (*op_loc, "config"), note)
+            d.problems.validation(exc, cls.Config, (*op_loc, "config"), note)
 
-    output_keys: dict[str, dict[str, str]] = {}
-    key_owner: dict[str, tuple[str, str]] = {}
-    for index, model in models.items():
-        if model.id not in classes:
+
+def _assign_output_keys(d: _Draft) -> None:
+    """Every output a key: pinned in ``outputs:`` or ``<namespace>/<operator>/<port>``, each key once."""
+    for index, model in d.models.items():
+        if model.id not in d.classes:
             continue
-        outs = out_types[model.id]
+        outs = d.out_types[model.id]
         for port in model.outputs:
             if port not in outs:
-                problems.at(
+                d.problems.at(
                     ("operators", index, "outputs", port),
-                    f"no output port {port!r} on {classes[model.id].__name__}"
+                    f"no output port {port!r} on {d.classes[model.id].__name__}"
                     + (_suggest(port, list(outs)) or _listing("outputs", outs)),
                     at_key=True,
                 )
         keys: dict[str, str] = {}
         for port in outs:
-            key = model.outputs.get(port) or f"{namespace}/{model.id}/{port}"
-            if key in key_owner:
-                other = "/".join(key_owner[key])
+            key = model.outputs.get(port) or f"{d.namespace}/{model.id}/{port}"
+            if key in d.key_owner:
+                other = "/".join(d.key_owner[key])
                 loc: Loc = ("operators", index, "outputs", port)
                 if port not in model.outputs:
                     loc = ("operators", index, "id")
-                problems.at(loc, f"key {key!r} of {model.id}/{port} is already published by {other}")
+                d.problems.at(loc, f"key {key!r} of {model.id}/{port} is already published by {other}")
                 continue
-            key_owner[key] = (model.id, port)
+            d.key_owner[key] = (model.id, port)
             keys[port] = key
-        output_keys[model.id] = keys
-    produced_types = {key: out_types[op][port] for key, (op, port) in key_owner.items() if op in out_types}
+        d.output_keys[model.id] = keys
 
-    # Inputs: every wired port resolves to a timer, an output of the flow or an external key.
-    input_specs: dict[str, dict[str, InputSpec]] = {}
-    external_keys: list[str] = []
-    for index, model in models.items():
-        if model.id not in classes:
+
+def _wire_inputs(d: _Draft) -> None:
+    """Every wired port resolves to a timer, an output of the flow or an external key, of its type."""
+    produced_types = {key: d.out_types[op][port] for key, (op, port) in d.key_owner.items() if op in d.out_types}
+    unloaded = {op: (m.outputs, d.namespace) for op, m in d.unloaded.items()}
+    for index, model in d.models.items():
+        if model.id not in d.classes:
             continue
-        cls = classes[model.id]
-        ins = in_types[model.id]
+        cls = d.classes[model.id]
+        ins = d.in_types[model.id]
         specs: dict[str, InputSpec] = {}
         for port, wiring in model.inputs.items():
             loc = ("operators", index, "inputs", port)
-            long_form = isinstance(data["operators"][index]["inputs"][port], dict)
+            long_form = isinstance(d.data["operators"][index]["inputs"][port], dict)
             where: Loc = (*loc, "key" if wiring.key is not None else "source") if long_form else loc
-            line, col = _locate(root, loc, at_key=True)
+            line, col = _locate(d.root, loc, at_key=True)
             if port not in ins:
-                problems.at(
+                d.problems.at(
                     loc,
                     f"no input port {port!r} on {cls.__name__}"
                     + (_suggest(port, list(ins)) or _listing("inputs", ins)),
                     at_key=True,
                 )
                 continue
-            expected = ins[port]
             spec = _resolve_input(
                 port=port,
                 wiring=wiring,
-                expected=expected,
+                expected=ins[port],
                 consumer=cls.__name__,
-                classes=classes,
-                output_keys=output_keys,
-                out_types=out_types,
+                classes=d.classes,
+                output_keys=d.output_keys,
+                out_types=d.out_types,
                 produced_types=produced_types,
-                known_ids=known_ids,
+                known_ids=d.known_ids,
                 line=line,
                 col=col,
-                report=lambda msg, _loc=loc, _where=where: problems.at(_loc, msg, point=_where),
-                unloaded={op: (m.outputs, namespace) for op, m in unloaded.items()},
+                report=lambda msg, _loc=loc, _where=where: d.problems.at(_loc, msg, point=_where),
+                unloaded=unloaded,
             )
             if spec is not None:
                 specs[port] = spec
                 if spec.kind == "key" and spec.key is not None:
-                    external_keys.append(spec.key)
-        input_specs[model.id] = {p: specs[p] for p in ins if p in specs}
-    for op_id, model in unloaded.items():
-        input_specs[op_id] = {port: _wiring_only(port, wiring, namespace, output_keys, unloaded)
-                              for port, wiring in model.inputs.items()}
+                    d.external_keys.append(spec.key)
+        d.input_specs[model.id] = {p: specs[p] for p in ins if p in specs}
+    for op_id, model in d.unloaded.items():
+        d.input_specs[op_id] = {port: _wiring_only(port, wiring, d.namespace, d.output_keys, d.unloaded)
+                                for port, wiring in model.inputs.items()}
 
-    record = _resolve_record(
-        record_model,
-        name=name,
-        seed=flow_seed,
-        output_keys=output_keys,
-        external_keys=external_keys,
-        problems=problems,
-        lenient=only is not None,
-    )
-    problems.raise_if_any()
-    assert top is not None  # no problems means the top level validated
 
+def _assemble(d: _Draft, record: RecordSpec | None, *, path: Path | None, text: str, clock: Clock | None,
+              overrides: Sequence[str]) -> Flow:
+    """The checked flow as frozen records."""
+    assert d.top is not None  # no problems means the top level validated
     operators: dict[str, OperatorSpec] = {}
-    for index, model in models.items():
-        if model.id in unloaded:
-            line = _locate(root, ("operators", index))[0]
-            operators[model.id] = _unloaded_spec(model, input_specs[model.id], line=line)
+    for index, model in d.models.items():
+        line = _locate(d.root, ("operators", index))[0]
+        if model.id in d.unloaded:
+            operators[model.id] = _unloaded_spec(model, d.input_specs[model.id], line=line)
             continue
-        config, raw_config = configs[model.id]
-        outs = out_types[model.id]
+        config, raw_config = d.configs[model.id]
+        outs = d.out_types[model.id]
         operators[model.id] = OperatorSpec(
             id=model.id,
             use=model.use,
-            cls=classes[model.id],
+            cls=d.classes[model.id],
             config=config,
             raw_config=raw_config,
-            inputs=input_specs[model.id],
-            outputs={p: OutputSpec(p, output_keys[model.id][p], outs[p]) for p in outs},
-            restart=RestartPolicy(
-                policy=model.restart.policy,
-                max_restarts=model.restart.max,
-                backoff_s=float(model.restart.backoff_s),
-            ),
+            inputs=d.input_specs[model.id],
+            outputs={p: OutputSpec(p, d.output_keys[model.id][p], outs[p]) for p in outs},
+            restart=RestartPolicy(policy=model.restart.policy, max_restarts=model.restart.max,
+                                  backoff_s=float(model.restart.backoff_s)),
             start_timeout_s=float(model.start_timeout_s),
-            line=_locate(root, ("operators", index))[0],
+            line=line,
         )
     device = any(spec.reads_device for spec in operators.values())
     return Flow(
-        name=top.flow,
-        seed=flow_seed,
-        namespace=namespace,
-        duration_s=None if top.duration_s is None else float(top.duration_s),
+        name=d.top.flow,
+        seed=d.seed,
+        namespace=d.namespace,
+        duration_s=None if d.top.duration_s is None else float(d.top.duration_s),
         operators=operators,
         record=record,
         path=path,
         text=text,
-        clock=clock or top.clock or ("wall" if device else "sim"),
+        clock=clock or d.top.clock or ("wall" if device else "sim"),
         overrides=tuple(overrides),
     )
 

@@ -46,7 +46,8 @@ def test_failing_on_a_message_restarts_per_policy_and_the_recording_keeps_everyt
     log = result.stderr
     assert log.count("Traceback (most recent call last)") == 1  # shown once, then named
     assert log.count(
-        "[faulty] failed again with the same error: tests.operators.faults.InjectedFault: message 11 makes 'faulty' fail"
+        "[faulty] failed again with the same error: "
+        "tests.operators.faults.InjectedFault: message 11 makes 'faulty' fail"
     ) == 2
     assert "[faulty] restarting (restart 2 of 2)" in log
     assert "restart policy exhausted, stopping the flow" in log
@@ -77,7 +78,7 @@ def test_an_undecodable_payload_is_counted_once_and_the_operator_keeps_running(t
         )
         while "external/@alive/filter" not in alive and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(0.5)  # the launcher's start signal
+        # Its subscription exists once its token does; what arrives before the start waits in its inbox.
         pub = SequencedPublisher(session, "ext/raw", "sonoflow_msgs/msg/Sample")
         for i in range(3):
             pub.put(b"\x00\x01 not cdr at all")

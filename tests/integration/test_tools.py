@@ -8,6 +8,7 @@ import os
 import re
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from sonoflow.compose import compose_yaml
 from sonoflow.flow import load_flow
 from sonoflow.launcher import runtime_file
 from sonoflow.mcapio import read_recording
-from sonoflow.transport import free_loopback_endpoint, open_router
+from sonoflow.transport import free_loopback_endpoint, open_client, open_router
 from tests.conftest import REPO, payloads_by_key, run_cli, sonoflow_cmd
 
 
@@ -27,16 +28,21 @@ def start_long_demo(tmp_path: Path, *extra: str) -> subprocess.Popen[str]:
     )
 
 
-def wait_for_flow(proc: subprocess.Popen[str], namespace: str = "demo") -> None:
-    """Until this launcher (not a killed one before it) has written its endpoint and released its operators."""
+def wait_for_flow(proc: subprocess.Popen[str], namespace: str = "demo", key: str = "demo/filter/filtered") -> None:
+    """Until this launcher (not a killed one before it) has written its endpoint and ``key`` carried a
+    message: the operators are released and the data flows."""
     marker = runtime_file(namespace)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if marker.exists() and json.loads(marker.read_text())["pid"] == proc.pid:
-            time.sleep(3.0)  # operators start within about 3 s on a loaded 2-core machine
-            return
+    deadline = time.monotonic() + 120
+    while not (marker.exists() and json.loads(marker.read_text())["pid"] == proc.pid):
+        assert time.monotonic() < deadline and proc.poll() is None, "the flow did not start"
         time.sleep(0.05)
-    raise AssertionError("the flow did not start")
+    flowing = threading.Event()
+    session = open_client(json.loads(marker.read_text())["endpoint"])
+    try:
+        session.declare_subscriber(key, lambda _sample: flowing.set())
+        assert flowing.wait(max(1.0, deadline - time.monotonic())), f"nothing on {key}"
+    finally:
+        session.close()
 
 
 def stop(proc: subprocess.Popen[str]) -> str:
