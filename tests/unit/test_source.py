@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-from tests.operators.faults import CountingSource, InjectedFault
 from sonoflow.harness import run_source
 from sonoflow.host import OperatorHost, SourceRunner
 from sonoflow.messages import Sample, header, stamp_ns_of
 from sonoflow.operator import Source
+from tests.operators.faults import CountingSource, InjectedFault
 
 
 def test_source_emits_in_order_with_rising_receive_stamps() -> None:
