@@ -17,7 +17,7 @@ def cmd_simulate_frame(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     """Add ``sonoflow simulate ...``."""
     p = sub.add_parser("simulate", help="simulated rig utilities")
     simsub = p.add_subparsers(dest="what", required=True)
