@@ -45,7 +45,9 @@ class RobotRig(Operator):
         physics_hz: int = Field(1000, gt=0)
         max_force_n: float = Field(20.0, gt=0, le=40)
         max_speed_mps: float = Field(0.05, gt=0, le=0.25)
-        stale_after_ms: float = Field(100.0, gt=0)
+        stale_after_ms: float = Field(
+            80.0, gt=0, description="hold when the newest command or force is older: with 100 Hz ticks the hold "
+                                    "comes at most one tick later, so inputs that stop are held on within 90 ms")
         retract_after_ms: float = Field(1000.0, ge=0)
         force_sensor: Literal["ideal", "iiwa_torque", "ati_gamma", "ati_mini45"] = Field(
             "ati_gamma", description="the seed's rig has a SCHUNK FTD-Gamma (ATI Gamma) at the flange; iiwa_torque: "
