@@ -8,25 +8,25 @@ services:
   recorder:
     build: .
     image: sonoflow:latest
-    command: ["python", "-m", "sonoflow.recorder", "flows/demo.yaml", "--connect", "tcp/zenoh:7447", "--seed", "7", "--out", "recordings/demo-7.mcap"]
+    command: ["python", "-m", "sonoflow.recorder", "flows/demo.yaml", "--connect", "tcp/zenoh:7447", "--seed", "7", "--clock", "sim", "--out", "recordings/demo-7.mcap"]
     depends_on: ["zenoh"]
     restart: "no"
     volumes: ["./recordings:/app/recordings"]
   source:
     build: .
     image: sonoflow:latest
-    command: ["python", "-m", "sonoflow.node", "flows/demo.yaml", "--operator", "source", "--connect", "tcp/zenoh:7447", "--seed", "7", "--barrier"]
+    command: ["python", "-m", "sonoflow.node", "flows/demo.yaml", "--operator", "source", "--connect", "tcp/zenoh:7447", "--seed", "7", "--clock", "sim", "--recorder", "--barrier"]
     depends_on: ["zenoh"]
     restart: "no"
   filter:
     build: .
     image: sonoflow:latest
-    command: ["python", "-m", "sonoflow.node", "flows/demo.yaml", "--operator", "filter", "--connect", "tcp/zenoh:7447", "--seed", "7", "--barrier"]
+    command: ["python", "-m", "sonoflow.node", "flows/demo.yaml", "--operator", "filter", "--connect", "tcp/zenoh:7447", "--seed", "7", "--clock", "sim", "--recorder", "--barrier"]
     depends_on: ["zenoh"]
     restart: "no"
   sink:
     build: .
     image: sonoflow:latest
-    command: ["python", "-m", "sonoflow.node", "flows/demo.yaml", "--operator", "sink", "--connect", "tcp/zenoh:7447", "--seed", "7", "--barrier"]
+    command: ["python", "-m", "sonoflow.node", "flows/demo.yaml", "--operator", "sink", "--connect", "tcp/zenoh:7447", "--seed", "7", "--clock", "sim", "--recorder", "--barrier"]
     depends_on: ["zenoh"]
     restart: "no"
