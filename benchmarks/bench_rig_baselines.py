@@ -312,6 +312,10 @@ def write_figure(path: Path, kind: str, jobs: int = 2) -> None:
             return x, int(mid - v / scale * (panel_h / 2 - 25))
 
         cv2.line(img, (margin, mid), (width - margin, mid), (200, 200, 200), 1)
+        for tick_mm in range(0, int(y_max) + 1, 50):
+            x, _ = px(float(tick_mm), 0.0)
+            cv2.line(img, (x, mid - 4), (x, mid + 4), (120, 120, 120), 1)
+            cv2.putText(img, f"{tick_mm}", (x + 2, mid + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (120, 120, 120), 1)
         for v in patient.vertebrae:
             x, _ = px(v.spinous_y_m * 1e3, 0.0)
             if margin <= x <= width - margin:
@@ -380,9 +384,8 @@ def main() -> None:
 
     kinds = [args.rig]
     if args.ablation:
-        kinds = ["ideal", "sensor_gamma_only", "sensor_iiwa_only", "viscoelastic_only", "stiffness_only",
-                 "friction_uniform_only", "friction_only", "realistic_uniform_gel", "realistic", "realistic_iiwa",
-                 "realistic_breathing", "realistic_dry_gel"]
+        kinds = ["ideal", "sensor_iiwa_only", "viscoelastic_only", "stiffness_only", "friction_only", "realistic",
+                 "realistic_iiwa", "realistic_breathing", "realistic_dry_gel"]
     do_frames = not args.no_frames and not args.ablation and bool(seeds)
     tasks = [(args.rig, s, True) for s in TRAINING_SEEDS] if do_frames else []
     tasks += [(kind, s, do_frames and kind == args.rig) for kind in kinds for s in seeds]

@@ -417,8 +417,7 @@ class RobotSim:
         """How far breathing has lifted the back now (0 without breathing)."""
         if self._tissue is None or not self._tissue.breathing_enabled:
             return 0.0
-        self._tissue.begin_step(self.sim_time_ns / NS_PER_S, self._step_ns / NS_PER_S)
-        return self._tissue.surface_lift()[0]
+        return self._tissue.surface_lift(self.sim_time_ns / NS_PER_S)[0]
 
     @property
     def tissue_state(self) -> TissueState | None:

@@ -314,11 +314,11 @@ class TissueState:
 
     # ------------------------------------------------------------------ fields
 
-    def surface_lift(self) -> tuple[float, float]:
-        """Breathing: vertical offset of the back (m) and its rate (m/s) now."""
+    def surface_lift(self, t_s: float | None = None) -> tuple[float, float]:
+        """Breathing: vertical offset of the back (m) and its rate (m/s) now (or at ``t_s``)."""
         if not self.breathing_enabled:
             return 0.0, 0.0
-        phase = self._breath_omega * self.t_s + self._breath_phase
+        phase = self._breath_omega * (self.t_s if t_s is None else t_s) + self._breath_phase
         return self._breath_amp * math.sin(phase), self._breath_amp * self._breath_omega * math.cos(phase)
 
     def modulus_factor(self, y_m: FloatArray) -> FloatArray:
