@@ -324,6 +324,10 @@ class Node:
         for pub in self.publishers.values():
             pub.end()
         self._send_acks()
+        if self.sim:  # whatever still comes is not taken: producers must not wait for this process
+            for port in self.consumed:
+                key = self.inbox.ports[port].key
+                self.session.put(ack_key(self.flow.namespace, self.spec.id, key), Ack.gone(self.instance).encode())
         for pub in self.publishers.values():
             pub.wait_taken()
         self.state = "done"

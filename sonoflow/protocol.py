@@ -56,6 +56,9 @@ class Control(Enum):
 
 ACK = struct.Struct("<IQI")
 """producer instance, sequence handled through, consumer instance."""
+ANY_INSTANCE = 0xFFFFFFFF
+TAKEN_ALL = 0xFFFFFFFFFFFFFFFF
+"""With ANY_INSTANCE: the consumer has ended and takes nothing more, so nobody waits for it."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,14 @@ class Ack:
     producer_instance: int
     sequence: int
     consumer_instance: int
+
+    @classmethod
+    def gone(cls, consumer_instance: int) -> Ack:
+        return cls(ANY_INSTANCE, TAKEN_ALL, consumer_instance)
+
+    @property
+    def is_gone(self) -> bool:
+        return self.producer_instance == ANY_INSTANCE and self.sequence == TAKEN_ALL
 
     def encode(self) -> bytes:
         return ACK.pack(self.producer_instance, self.sequence, self.consumer_instance)

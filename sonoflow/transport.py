@@ -181,7 +181,7 @@ class _Credit:
                 self.consumer_instance[consumer] = ack.consumer_instance
                 if ack.sequence == 0:
                     self.requests.append(consumer)  # a restarted consumer: send it what is retained
-            if ack.producer_instance == self.instance and ack.sequence > self.acked[consumer]:
+            if ack.is_gone or (ack.producer_instance == self.instance and ack.sequence > self.acked[consumer]):
                 self.acked[consumer] = ack.sequence
                 floor = min(self.acked.values())
                 while self.retained and self.retained[0][0] <= floor:
