@@ -1,0 +1,122 @@
+"""Sim-time flow control on real Zenoh sessions (router + clients on loopback): a publisher waits
+a window ahead of its slowest consumer, re-sends to a restarted one, and never waits for one that
+has ended."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+
+import pytest
+import zenoh
+
+from sonoflow.protocol import Ack, ack_key, resend_key
+from sonoflow.transport import (
+    FlowControl,
+    SequencedPublisher,
+    free_loopback_endpoint,
+    open_client,
+    open_router,
+    unpack_attachment,
+)
+
+NS = "fc"
+KEY = "fc/producer/out"
+TYPE = "sonoflow_msgs/msg/Sample"
+
+
+@pytest.fixture
+def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    endpoint = free_loopback_endpoint()
+    router = open_router(endpoint)
+    producer, consumer = open_client(endpoint), open_client(endpoint)
+    try:
+        yield producer, consumer
+    finally:
+        for s in (producer, consumer, router):
+            s.close()
+
+
+class Received:
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.sequences: list[int] = []
+        self.flags: list[int] = []
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        att = unpack_attachment(sample.attachment.to_bytes() if sample.attachment else None)
+        assert att is not None
+        with self.cond:
+            self.sequences.append(att.sequence)
+            self.flags.append(att.flags)
+            self.cond.notify_all()
+
+    def wait_count(self, n: int, timeout_s: float = 10.0) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: len(self.sequences) >= n, timeout_s)
+
+
+def _publish_in_thread(pub: SequencedPublisher, count: int) -> tuple[threading.Thread, list[int]]:
+    done: list[int] = []
+
+    def run() -> None:
+        for i in range(count):
+            pub.put(b"x" * 8)
+            done.append(i + 1)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread, done
+
+
+def test_a_publisher_waits_a_window_ahead_of_its_consumer_and_goes_on_when_acknowledged(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
+    producer, consumer = sessions
+    live = Received()
+    sub = consumer.declare_subscriber(KEY, live)
+    waits: list[str] = []
+    pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 4}, on_wait=waits.append))
+    thread, done = _publish_in_thread(pub, 10)
+    assert live.wait_count(4)
+    thread.join(1.0)
+    assert thread.is_alive() and len(done) == 4  # a window of 4 and no acknowledgement: it waits
+    assert waits and waits[-1] == f"c to take {KEY}"
+    consumer.put(ack_key(NS, "c", KEY), Ack(0, 6, 0).encode())  # handled through 6: room up to 10
+    thread.join(10.0)
+    assert not thread.is_alive() and live.wait_count(10)
+    assert live.sequences == list(range(1, 11))
+    sub.undeclare()
+    pub.undeclare()
+
+
+def test_a_restarted_consumer_gets_what_its_predecessor_had_not_handled(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
+    producer, consumer = sessions
+    pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 100}, retain=True))
+    for _ in range(8):
+        pub.put(b"y" * 8)
+    consumer.put(ack_key(NS, "c", KEY), Ack(0, 3, 0).encode())  # the first instance handled 1..3, then died
+    resent = Received()
+    sub = consumer.declare_subscriber(resend_key(NS, "c", KEY), resent)
+    consumer.put(ack_key(NS, "c", KEY), Ack(0, 0, 1).encode())  # instance 1 asks for what is missing
+    for _ in range(500):  # until the request has arrived: the node's loop calls serve(); here the test does
+        pub.serve()
+        if resent.wait_count(1, timeout_s=0.02):
+            break
+    assert resent.wait_count(6)
+    assert resent.sequences == [4, 5, 6, 7, 8, 8]  # 4..8 again, then the marker: done through 8
+    assert resent.flags[-1] & 0x02 and not resent.flags[-1] & 0x01  # re-send done, stream not ended
+    sub.undeclare()
+    pub.undeclare()
+
+
+def test_nobody_waits_for_a_consumer_that_has_ended(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
+    producer, consumer = sessions
+    pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 2}))
+    pub.put(b"z")
+    pub.put(b"z")
+    consumer.put(ack_key(NS, "c", KEY), Ack.gone(0).encode())
+    thread, done = _publish_in_thread(pub, 20)
+    thread.join(10.0)
+    assert not thread.is_alive() and len(done) == 20
+    pub.end()
+    pub.wait_taken()  # returns: the ended consumer counts as having taken everything
+    pub.undeclare()
