@@ -23,10 +23,11 @@ from sonoflow.transport import (
 NS = "fc"
 KEY = "fc/producer/out"
 TYPE = "sonoflow_msgs/msg/Sample"
+Sessions = tuple[zenoh.Session, zenoh.Session]
 
 
 @pytest.fixture
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+def sessions() -> Iterator[Sessions]:
     endpoint = free_loopback_endpoint()
     router = open_router(endpoint)
     producer, consumer = open_client(endpoint), open_client(endpoint)
@@ -69,7 +70,7 @@ def _publish_in_thread(pub: SequencedPublisher, count: int) -> tuple[threading.T
     return thread, done
 
 
-def test_a_publisher_waits_a_window_ahead_of_its_consumer_and_goes_on_when_acknowledged(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
+def test_a_publisher_waits_a_window_ahead_of_its_consumer_and_goes_on_when_acknowledged(sessions: Sessions) -> None:
     producer, consumer = sessions
     live = Received()
     sub = consumer.declare_subscriber(KEY, live)
@@ -88,7 +89,7 @@ def test_a_publisher_waits_a_window_ahead_of_its_consumer_and_goes_on_when_ackno
     pub.undeclare()
 
 
-def test_a_restarted_consumer_gets_what_its_predecessor_had_not_handled(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
+def test_a_restarted_consumer_gets_what_its_predecessor_had_not_handled(sessions: Sessions) -> None:
     producer, consumer = sessions
     pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 100}, retain=True))
     for _ in range(8):
@@ -108,7 +109,7 @@ def test_a_restarted_consumer_gets_what_its_predecessor_had_not_handled(sessions
     pub.undeclare()
 
 
-def test_nobody_waits_for_a_consumer_that_has_ended(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
+def test_nobody_waits_for_a_consumer_that_has_ended(sessions: Sessions) -> None:
     producer, consumer = sessions
     pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 2}))
     pub.put(b"z")
