@@ -61,7 +61,10 @@ def one_run() -> tuple[float, float]:
         proc.communicate(timeout=120)
         messages = list(read_recording(rec).messages())
     first_ns = min(m.log_time_ns for m in messages)
-    back_ns = min(m.log_time_ns for m in messages if m.key == "demo/filter/filtered" and m.log_time_ns > kill_ns)
+    # The restarted instance numbers its messages from 1 again (in-flight ones of the killed one may
+    # still arrive after the kill).
+    back_ns = min(m.log_time_ns for m in messages
+                  if m.key == "demo/filter/filtered" and m.sequence == 1 and m.log_time_ns > kill_ns)
     return (first_ns - t0_ns) / 1e9, (back_ns - kill_ns) / 1e9
 
 
