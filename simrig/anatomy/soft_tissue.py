@@ -127,6 +127,7 @@ class SoftTissue:
         muscle = np.greater_equal(depth, fascia_bottom)
         _add(labels, muscle, TissueId.MULTIFIDUS - TissueId.FASCIA)
         adx = np.abs(dx)
+        # Compartments, as a step from multifidus computed everywhere and applied in the muscle.
         # Multifidus / erector spinae boundary: at the fascia at multifidus_x, sloping medially with depth.
         boundary = depth - fascia_bottom
         boundary *= np.float32(-p.multifidus_slope)
@@ -135,18 +136,18 @@ class SoftTissue:
         lateral = np.greater(offset, 0.0)
         outside = np.greater(adx, np.float32(p.erector_x_m))
         outside |= np.greater(depth, self._gather("deep_depth", rows))
-        outside &= muscle
-        lateral &= muscle
         lateral |= outside
-        _add(labels, lateral, TissueId.ERECTOR_SPINAE - TissueId.MULTIFIDUS)
-        _add(labels, outside, TissueId.MUSCLE - TissueId.ERECTOR_SPINAE)
+        step = lateral.view(np.int8) * np.int8(TissueId.ERECTOR_SPINAE - TissueId.MULTIFIDUS)
+        _add(step, outside, TissueId.MUSCLE - TissueId.ERECTOR_SPINAE)
         np.abs(offset, out=offset)
         septum = np.less(offset, np.float32(p.septum_half_m))
-        septum &= muscle
         septum &= ~outside
-        _add(labels, septum, TissueId.FASCIA - TissueId.MULTIFIDUS)  # both sides of the septum read fascia
+        # Both sides of the septum read fascia: from multifidus (12) or erector spinae (13) to 11.
+        _add(step, septum, TissueId.FASCIA - TissueId.MULTIFIDUS)
         septum &= lateral
-        _add(labels, septum, TissueId.MULTIFIDUS - TissueId.ERECTOR_SPINAE)
+        _add(step, septum, TissueId.MULTIFIDUS - TissueId.ERECTOR_SPINAE)
+        step *= muscle.view(np.int8)
+        labels += step
         if self._has_septa:
             # Only the samples (columns of a 2-D grid) that can be in the fat are looked at.
             cols = _fat_columns(depth, np.float32(p.skin_m), fat_bottom)
