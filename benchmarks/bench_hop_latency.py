@@ -289,7 +289,7 @@ def find_node_pid(launcher_pid: int, timeout_s: float = START_TIMEOUT_S) -> int:
             if not entry.isdigit():
                 continue
             try:
-                argv = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+                argv = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").split()  # zygote titles too
             except OSError:
                 continue
             if b"sonoflow.node" in argv and str(launcher_pid).encode() in argv and str(FLOW).encode() in argv:

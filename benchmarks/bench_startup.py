@@ -4,10 +4,11 @@ operator's first output, with where the time goes.
 Runs ``sonoflow run flows/demo.yaml --set source.duration_s=8 --record TMP`` (the README's first
 flow), kills the ``filter`` node 3 s after the first message (its policy restarts it after a
 0.5 s backoff), and reads the recording's receive times: the first message after the command, and
-the first ``demo/filter/filtered`` after the kill. Then the pieces a process start is made of,
-each a fresh interpreter (median of 3): the interpreter, the runtime's imports, a node's flow load
-(its own operator only), and opening a Zenoh session. Goals (issue 8): first message within 2 s of
-the command, a restarted operator back within 1 s.
+the first ``demo/filter/filtered`` after the kill, with the operators forked from the pre-loaded
+zygote (the default) and, as the baseline in the same run, as fresh interpreters. Then the pieces
+a process start is made of, each a fresh interpreter (median of 3): the interpreter, the runtime's
+imports, a node's flow load (its own operator only), and opening a Zenoh session. Goals (issue 8):
+first message within 2 s of the command, a restarted operator back within 1 s.
 
     python benchmarks/bench_startup.py [--runs 3]
 """
@@ -41,13 +42,13 @@ PIECES = [
 ]
 
 
-def one_run() -> tuple[float, float]:
+def one_run(*extra: str) -> tuple[float, float]:
     """(s from the command to the first recorded message, s from the kill to the filter's next output)."""
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "demo.mcap"
         t0_ns = time.time_ns()
         proc = subprocess.Popen([sys.executable, "-m", "sonoflow.cli", "run", "flows/demo.yaml",
-                                 "--set", "source.duration_s=8", "--record", str(rec)],
+                                 "--set", "source.duration_s=8", "--record", str(rec), *extra],
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         assert proc.stderr is not None
         for line in proc.stderr:  # the status block shows the filter running once the flow started
@@ -82,13 +83,19 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3)
     args = parser.parse_args()
     print(f"CPU: {cpu_model()}; load average {os.getloadavg()[0]:.2f}")
-    runs = [one_run() for _ in range(args.runs)]
+    modes = {"forked from the zygote": (), "baseline: fresh interpreters (--no-zygote)": ("--no-zygote",)}
+    runs: dict[str, list[tuple[float, float]]] = {name: [] for name in modes}
+    for _ in range(args.runs):  # interleaved, so a neighbour's load hits both alike
+        for name, extra in modes.items():
+            runs[name].append(one_run(*extra))
     print(f"{'measure (sonoflow run flows/demo.yaml)':<58} {'median s':>9} {'runs':>24}  goal")
-    firsts, backs = [r[0] for r in runs], [r[1] for r in runs]
-    print(f"{'command -> first recorded message':<58} {statistics.median(firsts):9.2f} "
-          f"{' '.join(f'{x:.2f}' for x in firsts):>24}  2.0")
-    print(f"{'SIGKILL of filter -> its next output (0.5 s backoff)':<58} {statistics.median(backs):9.2f} "
-          f"{' '.join(f'{x:.2f}' for x in backs):>24}  1.0")
+    for name, results in runs.items():
+        firsts, backs = [r[0] for r in results], [r[1] for r in results]
+        print(name)
+        print(f"{'  command -> first recorded message':<58} {statistics.median(firsts):9.2f} "
+              f"{' '.join(f'{x:.2f}' for x in firsts):>24}  2.0")
+        print(f"{'  SIGKILL of filter -> its next output (0.5 s backoff)':<58} {statistics.median(backs):9.2f} "
+              f"{' '.join(f'{x:.2f}' for x in backs):>24}  1.0")
     print()
     print(f"{'piece of a process start (fresh interpreter each)':<58} {'median s':>9}")
     for name, code in PIECES:

@@ -18,8 +18,9 @@ def cpu_ns(pid: int) -> int | None:
 
 
 def cmdline(pid: int) -> list[str]:
+    """argv of ``pid``; a process forked from the zygote shows its argv as one title, split here alike."""
     try:
-        return [a.decode(errors="replace") for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") if a]
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").split()
     except OSError:
         return []
 

@@ -36,19 +36,26 @@ def _load(args: argparse.Namespace) -> Any:
 def cmd_run(args: argparse.Namespace) -> int:
     from sonoflow.launcher import Launcher
     from sonoflow.timers import parse_rate
+    from sonoflow.zygote import Zygote
 
     try:
         parse_rate(args.rate)
     except ValueError as exc:
         raise SonoflowError(str(exc)) from exc
-    flow = _load(args)
+    zygote = Zygote(args.flow) if not args.no_zygote else None  # imports beside the flow check below
+    try:
+        flow = _load(args)
+    except BaseException:
+        if zygote is not None:
+            zygote.close()
+        raise
     record = args.record or (flow.record.path if flow.record and not args.no_record else None)
     seed_args = ["--seed", str(flow.seed), "--clock", flow.clock, "--rate", args.rate]
     seed_args += [a for o in args.overrides for a in ("--set", o)]
     launcher = Launcher(
         flow, flow_path=args.flow, seed_args=seed_args, record_path=record,
         duration_s=args.duration if args.duration is not None else flow.duration_s,
-        connect=args.connect, grace_s=args.grace,
+        connect=args.connect, grace_s=args.grace, zygote=zygote,
     )
     code = launcher.run()
     if record and Path(record).exists():
@@ -295,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grace", type=float, default=5.0, metavar="S", help="grace period of each stop step")
     p.add_argument("--clock", choices=["sim", "wall"],
                    help="override the flow's clock (default: sim, or wall when an operator reads a device)")
+    p.add_argument("--no-zygote", action="store_true",
+                   help="start each operator as a fresh interpreter instead of forking a pre-loaded one")
     p.add_argument("--rate", default="1", metavar="R|max",
                    help="sim time: run at most R times real time, or as fast as the operators go (max)")
     p.set_defaults(func=cmd_run)

@@ -29,6 +29,7 @@ from sonoflow.flow import Flow, OperatorSpec
 from sonoflow.node import TRACEBACK_BEGIN, TRACEBACK_END
 from sonoflow.protocol import RECORDER_ID, Control, Status, alive_key, control_key, status_key
 from sonoflow.transport import free_loopback_endpoint, open_client, open_router
+from sonoflow.zygote import ForkedProcess, Zygote
 
 
 def runtime_file(namespace: str) -> Path:
@@ -41,7 +42,7 @@ class Child:
     id: str
     argv: list[str]
     spec: OperatorSpec | None
-    proc: subprocess.Popen[bytes] | None = None
+    proc: subprocess.Popen[bytes] | ForkedProcess | None = None
     instance: int = 0
     restarts: int = 0
     restart_at: float | None = None
@@ -129,6 +130,7 @@ class Launcher:
         connect: str | None = None,
         grace_s: float = 5.0,
         console: Console | None = None,
+        zygote: Zygote | None = None,
     ) -> None:
         self.flow = flow
         self.flow_path = flow_path
@@ -138,6 +140,8 @@ class Launcher:
         self.connect = connect
         self.grace_s = grace_s
         self.console = console or Console(sys.stderr)
+        self.zygote = zygote
+        """Forks the operator processes with the imports done (None: plain processes)."""
         self.board = StatusBoard()
         self.alive: set[str] = set()
         self.alive_lock = threading.Lock()
@@ -155,21 +159,28 @@ class Launcher:
             argv += ["--instance", str(child.instance), "--no-wait"]
             for key in self._ended_keys():
                 argv += ["--ended", key]
-        child.proc = subprocess.Popen(
-            argv,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
+        child.proc = None
+        if self.zygote is not None and self.zygote.ready():
+            try:
+                child.proc = self.zygote.spawn(argv)
+            except OSError as exc:
+                self.console.line(f"[{child.id}] starting it as a plain process: {exc}")
+        if child.proc is None:
+            child.proc = subprocess.Popen(
+                argv,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
         child.exit_code = None
         child.state = "starting"
         child.started_at = time.monotonic()
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
         child.reader.start()
 
-    def _pump(self, child: Child, proc: subprocess.Popen[bytes]) -> None:
+    def _pump(self, child: Child, proc: subprocess.Popen[bytes] | ForkedProcess) -> None:
         """Prefix each output line with the operator id; show a traceback once per distinct error."""
         assert proc.stdout is not None
         block: list[str] | None = None
@@ -220,6 +231,8 @@ class Launcher:
         finally:
             signal.signal(signal.SIGINT, previous)
             self._kill_all()
+            if self.zygote is not None:
+                self.zygote.close()
             for sub in subs:
                 sub.undeclare()
             session.close()

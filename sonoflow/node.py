@@ -407,6 +407,9 @@ class Node:
             if not resent:
                 state.held.append(raw)
                 return False
+            if state.last_seen[0] < 0:  # what came before the re-send was its predecessor's, not missed
+                key = self.inbox.ports[port].key
+                self.gaps.last[key] = (att.instance, att.sequence if att.resend_done else att.sequence - 1)
             if att.resend_done:
                 state.syncing = False
                 state.last_seen = (att.instance, att.sequence)
@@ -575,9 +578,6 @@ def main(argv: list[str] | None = None) -> int:
     if not prepare_process(args):
         return EXIT_FAILED
     stop_event = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
-    signal.signal(signal.SIGINT, lambda *_: stop_event.set())
-
     try:
         flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides, clock=args.clock, only=args.operator)
         rate = parse_rate(args.rate)
@@ -588,7 +588,9 @@ def main(argv: list[str] | None = None) -> int:
     if spec is None:
         print(f"flow {flow.name!r} has no operator {args.operator!r}", file=sys.stderr)
         return EXIT_SETUP_FAILED
-    session = open_client(args.connect)
+    session = open_client(args.connect)  # until it is open, SIGTERM (the launcher's death) just ends us
+    signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
+    signal.signal(signal.SIGINT, lambda *_: stop_event.set())
     node: Node | None = None
     phase = "setup"
     try:

@@ -80,7 +80,7 @@ def _launcher_child(launcher_pid: int, operator: str) -> int:
             continue
         try:
             stat = (entry / "stat").read_text()
-            cmd = (entry / "cmdline").read_bytes().split(b"\0")
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").split()  # a forked child's title too
         except OSError:
             continue
         ppid = int(stat.rsplit(")", 1)[1].split()[1])
