@@ -83,6 +83,27 @@ def rig(steps: int, surface: TissueSurface | None, force_n: float, sweep: SweepC
     return run
 
 
+def paired(steps: int, surface: TissueSurface, configs: dict[str, RigConfig], chunk: int = 50) -> dict[str, float]:
+    """us/step of several rigs on the same sweep, stepped alternately ``chunk`` steps at a time, so
+    that a machine whose load changes by the second (a shared VM) slows them alike."""
+    sweep = SweepConfig(length_m=0.2)
+    sims = {name: RobotSim(cfg, surface) for name, cfg in configs.items()}
+    spent = dict.fromkeys(configs, 0.0)
+    try:
+        for _ in range(0, steps, chunk):
+            for name, sim in sims.items():
+                start = time.perf_counter()
+                for _ in range(chunk):
+                    sim.submit_command(sweep_command(sim.sim_time_ns, 0, sweep, surface))
+                    sim.step(1)
+                spent[name] += time.perf_counter() - start
+    finally:
+        for sim in sims.values():
+            sim.close()
+    done = (steps + chunk - 1) // chunk * chunk
+    return {name: wall / done * 1e6 for name, wall in spent.items()}
+
+
 def contact_only(steps: int, surface: TissueSurface) -> Timed:
     cfg = ContactConfig()
     face = face_samples_probe_m(cfg)
@@ -146,6 +167,19 @@ def main() -> None:
         us = wall / steps * 1e6
         bare_us = us if bare_us is None else bare_us
         print(f"{name:58s} {us:9.1f} {sim_s / wall:12.2f} {us / bare_us:8.1f}")
+
+    # Before/after of issue 9's realism on the same sweep, interleaved every 50 steps.
+    configs = {
+        "ideal sensor, elastic layer (before)": RigConfig(),
+        "ATI Gamma + realistic back (RobotRig default)": RigConfig.realistic("ati_gamma"),
+        "iiwa torque estimate + realistic back": RigConfig.realistic("iiwa_torque"),
+    }
+    pair_steps = max(steps, 1000) * repeats
+    print(f"\npaired, bump phantom sweep at 10 N, {pair_steps} steps each, alternating every 50 steps:")
+    result = paired(pair_steps, BumpTissue(), configs)
+    base = next(iter(result.values()))
+    for name, us in result.items():
+        print(f"  {name:52s} {us:9.1f} us/step  {us / base:5.2f}x")
 
 
 if __name__ == "__main__":

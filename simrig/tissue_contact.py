@@ -304,6 +304,7 @@ def layer_energy_j_per_m3(strain: FloatArray, modulus_pa: float, stiffening: flo
 #: centre, +x, -x, +y, -y, for the central-difference gradients.
 _GRADIENT_OFFSETS_X = np.array([0.0, 1.0, -1.0, 0.0, 0.0])[:, None]
 _GRADIENT_OFFSETS_Y = np.array([0.0, 0.0, 0.0, 1.0, -1.0])[:, None]
+_Y_ROWS = np.array([0.0, 1.0, -1.0])[:, None]  # centre, +y, -y: where a profile along y is needed
 
 
 def _skin_and_thickness(surface: TissueSurface, x_m: FloatArray, y_m: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -442,37 +443,30 @@ def _realistic_contact(
     skin_grad = (skin[1::2] - skin[2::2]) / (2 * d)
     thick_grad = (thick[1::2] - thick[2::2]) / (2 * d)
     thickness_term = energy_per_strain - s * pressure
+    stiffness_pa = modulus * (growth + 1.0)  # d(pressure)/d(strain)
+    energy_grad_y = 0.0
     if state.stiffness_enabled:
-        m5 = state.modulus_factor(y + d * _GRADIENT_OFFSETS_Y)  # (5, n); the profile is along y only
-        m = m5[0]
-        m_grad_y = (m5[3] - m5[4]) / (2 * d)
+        m3 = state.modulus_factor(y + d * _Y_ROWS)  # rows: centre, +y, -y (the profile runs along y)
+        m = m3[0]
+        energy_grad_y = float(((m3[1] - m3[2]) / (2 * d)) @ (h * energy_per_strain))
         pressure = m * pressure
         thickness_term = m * thickness_term
-        stiffness_scale = m
-        energy_grad_y = float(m_grad_y @ (h * energy_per_strain))
-    else:
-        stiffness_scale = None
-        energy_grad_y = 0.0
-    tangential_x, tangential_y = (-area_m2 * (skin_grad @ pressure + thick_grad @ thickness_term)).tolist()
-    tangential_y -= area_m2 * energy_grad_y
+        stiffness_pa = m * stiffness_pa
+    # pressure is 0 wherever the face is off the skin (the strain is clamped), so it feeds the memory as is
     if state.viscoelastic_enabled:
-        memory_pa = state.viscous_pressure_pa(x, y, np.where(contact, pressure, 0.0))
-        memory_pa = np.where(contact, memory_pa, 0.0)
-        mx, my = (-area_m2 * (skin_grad @ memory_pa)).tolist()
-        tangential_x += mx
-        tangential_y += my
+        total_pa = pressure + np.where(contact, state.viscous_pressure_pa(x, y, pressure), 0.0)
     else:
-        memory_pa = np.zeros(n)
+        total_pa = pressure
+    # the memory acts on the face like the elastic pressure: through the skin slope
+    tangential_x, tangential_y = (-area_m2 * (skin_grad @ total_pa + thick_grad @ thickness_term)).tolist()
+    tangential_y -= area_m2 * energy_grad_y
 
     wx, wy, wz = angular_velocity_patient_rad_s.tolist()
     rel = points - patient_from_probe.position_m
     point_vel = rel @ np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]]) + linear_velocity_patient_mps
     penetration_rate = (skin_grad * point_vel[:, :2].T).sum(axis=0) - point_vel[:, 2] + lift_rate_mps
-    stiffness_pa = modulus * np.exp(gamma_s)
-    if stiffness_scale is not None:
-        stiffness_pa = stiffness_pa * stiffness_scale
     viscous_pa = (config.viscous_time_s * stiffness_pa) * penetration_rate / h
-    normal_each = np.where(contact, np.maximum(area_m2 * (pressure + memory_pa + viscous_pa), 0.0), 0.0)
+    normal_each = np.where(contact, np.maximum(area_m2 * (total_pa + viscous_pa), 0.0), 0.0)
     normal_n = float(normal_each.sum())
     if normal_n <= 0.0:
         state.release()

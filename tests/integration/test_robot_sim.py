@@ -418,8 +418,13 @@ def lean_patient() -> tuple[Any, GriddedTissue]:
 
     patient = Patient.from_seed(7, bmi=21.0)
     return patient, GriddedTissue.from_surface(
-        patient, x_range_m=(-0.03, 0.03), y_range_m=(-0.03, 0.24), step_x_m=0.002
+        patient, x_range_m=(-0.03, 0.03), y_range_m=(-0.03, max(0.24, _sweep_end_m(patient) + 0.03)), step_x_m=0.002
     )
+
+
+def _sweep_end_m(patient: Any) -> float:
+    """Sacrum to 20 mm past L1: the sweep follows the subject (issue 9: L1 always inside)."""
+    return float(next(v.spinous_y_m for v in patient.vertebrae if v.level == "L1")) + 0.020
 
 
 def _levels(patient: Any, end_m: float) -> list[tuple[str, float]]:
@@ -430,8 +435,9 @@ def _levels(patient: Any, end_m: float) -> list[tuple[str, float]]:
 @pytest.mark.skipif(not HAVE_PATIENT, reason="simrig.patient not available")
 def test_patient_swing_centred_on_each_spinous_process(lean_patient: tuple[Any, GriddedTissue]) -> None:
     patient, surface = lean_patient
-    trace = sweep(surface, 0.040, 10.0, 0.20)
-    levels = _levels(patient, 0.20)
+    end_m = _sweep_end_m(patient)
+    trace = sweep(surface, 0.040, 10.0, end_m)
+    levels = _levels(patient, end_m)
     assert [name for name, _ in levels] == ["L5", "L4", "L3", "L2", "L1"]
     found = swings(trace, tuple(y for _, y in levels), detrend_sigma_m=0.015)
     for (name, y), (centre, pp) in zip(levels, found, strict=True):
