@@ -7,7 +7,7 @@ seed: 3
 operators:
   - id: planner
     use: simrig.ops.sweep_planner:SweepPlanner
-    config: {speed_mm_s: 20, length_mm: 200}
+    config: {speed_mm_s: 20}   # the sweep follows the subject: from near S1 to past L1
     inputs:
       tick: timer/hz/100
   - id: robot

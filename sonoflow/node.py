@@ -224,7 +224,11 @@ class Node:
         restartable = any(self.flow.operators[c].restart.policy != "never" for c in windows if c != RECORDER_ID)
         return FlowControl(self.flow.namespace, windows, retain=restartable,
                            abort=lambda: self.inbox.stop_requested or self._stop_event.is_set(),
-                           on_wait=self._on_wait)
+                           on_wait=self._on_wait, serve_all=self._serve_all)
+
+    def _serve_all(self) -> None:
+        for pub in self.publishers.values():
+            pub.serve()
 
     def _on_wait(self, who: str) -> None:
         self.waiting_for = who

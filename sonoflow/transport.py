@@ -154,6 +154,9 @@ class FlowControl:
     retain: bool = False
     abort: Callable[[], bool] = lambda: False
     on_wait: Callable[[str], None] = lambda _who: None
+    serve_all: Callable[[], None] | None = None
+    """Re-send for every publisher of the process while one waits: a restarted consumer of another
+    key may be what the wait is waiting on (None: this publisher only)."""
 
 
 class _Credit:
@@ -240,9 +243,14 @@ class SequencedPublisher:
         self.sequence = 0
         self.ended = False
 
+    def _serve_while_waiting(self) -> None:
+        control = self._credit.control if self._credit is not None else None
+        (control.serve_all if control is not None and control.serve_all is not None else self.serve)()
+
     def put(self, payload: bytes | memoryview) -> None:
         credit = self._credit
-        if credit is not None and not credit.wait(lambda: credit.behind(self.sequence + 1), self.serve):
+        if credit is not None and not credit.wait(lambda: credit.behind(self.sequence + 1),
+                                                  self._serve_while_waiting):
             return  # the flow is stopping: nobody will take it
         self.sequence += 1
         buffer = _as_buffer(payload)
@@ -278,7 +286,7 @@ class SequencedPublisher:
             def waiting() -> str | None:
                 return next((c for c, seq in credit.acked.items() if seq < final), None)
 
-            credit.wait(waiting, self.serve)
+            credit.wait(waiting, self._serve_while_waiting)
 
     def serve(self) -> None:
         """Re-send what restarted consumers had not taken (called on the publishing thread)."""

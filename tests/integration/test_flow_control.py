@@ -121,3 +121,34 @@ def test_nobody_waits_for_a_consumer_that_has_ended(sessions: Sessions) -> None:
     pub.end()
     pub.wait_taken()  # returns: the ended consumer counts as having taken everything
     pub.undeclare()
+
+
+def test_while_one_key_waits_the_process_still_re_sends_on_its_other_keys(sessions: Sessions) -> None:
+    """The deadlock this prevents: a source waits for consumer A of its images, A waits for the
+    filter, and the restarted filter waits for the source to re-send its samples."""
+    producer, consumer = sessions
+    other_key = "fc/producer/samples"
+    pubs: list[SequencedPublisher] = []
+
+    def serve_all() -> None:
+        for p in pubs:
+            p.serve()
+
+    images = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"a": 1}, serve_all=serve_all))
+    samples = SequencedPublisher(producer, other_key, TYPE,
+                                 flow_control=FlowControl(NS, {"f": 10}, retain=True, serve_all=serve_all))
+    pubs += [images, samples]
+    samples.put(b"s1")
+    samples.put(b"s2")
+    images.put(b"i1")
+    resent = Received()
+    consumer.declare_subscriber(resend_key(NS, "f", other_key), resent)
+    thread, done = _publish_in_thread(images, 1)  # a is one behind: this put waits
+    thread.join(0.3)
+    assert thread.is_alive()
+    consumer.put(ack_key(NS, "f", other_key), Ack(0, 0, 1).encode())  # the restarted filter asks
+    assert resent.wait_count(3), "no re-send while the image key waited"
+    assert resent.sequences == [1, 2, 2]
+    consumer.put(ack_key(NS, "a", KEY), Ack(0, 1, 0).encode())
+    thread.join(10.0)
+    assert not thread.is_alive() and done == [1]
