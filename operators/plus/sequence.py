@@ -138,6 +138,7 @@ class ReconstructionSettings:
     interpolation: str = "NEAREST_NEIGHBOR"  # or LINEAR
     compounding: str = "MEAN"  # MEAN, MAXIMUM, LATEST
     fill_holes: bool = False
+    stick_length_limit_vox: int = 9  # the first STICK HoleFillingElement's StickLengthLimit
     reference: str = "Reference"
 
 
@@ -195,6 +196,8 @@ def read_config(path: Path | str) -> PlusConfig:
         compounding=vr.get("CompoundingMode", "MEAN").upper() if vr.get("CompoundingMode") else
         ("MEAN" if vr.get("Compounding", "ON").upper() == "ON" else "LATEST"),
         fill_holes=vr.get("FillHoles", "OFF").upper() == "ON",
+        stick_length_limit_vox=next((int(e.get("StickLengthLimit", "9")) for e in vr.iter("HoleFillingElement")
+                                     if e.get("Type", "").upper() == "STICK"), 9),
         reference=vr.get("ReferenceCoordinateFrame", "Reference"),
     )
     return PlusConfig(transforms, settings)
