@@ -58,6 +58,7 @@ class PlusSequencePlayer(Source):
         rate: float = Field(0.0, ge=0, description="playback speed (1: as recorded); 0: as fast as consumers take")
         reference: str = "Reference"
         frame_id: str = "reference"
+        bin_px: int = Field(1, ge=1, le=16, description="average bin x bin pixel blocks (spacing scales with it)")
 
     outputs = {"probe_pose": PoseStamped, "image_info": UsImageInfo, "image": Image}
 
@@ -71,6 +72,15 @@ class PlusSequencePlayer(Source):
     def run_source(self, ctx: Context, io: SourceIO) -> None:
         cfg = ctx.config
         frames = mf_frames(self.seq)
+        b = cfg.bin_px
+        image_to_probe = self.image_to_probe
+        if b > 1:  # binned pixel (c, r) is the centre of original pixels b*c .. b*c + b - 1
+            n, r0, c0 = frames.shape
+            frames = frames[:, : r0 // b * b, : c0 // b * b].reshape(n, r0 // b, b, c0 // b, b).mean(axis=(2, 4))
+            frames = np.rint(frames).astype(self.seq.frames.dtype)
+            scale = np.diag([b, b, 1.0, 1.0])
+            scale[:2, 3] = (b - 1) / 2
+            image_to_probe = image_to_probe @ scale
         probe_to_ref, ok = self.seq.probe_to_reference(cfg.reference)
         rows, cols = frames.shape[1:]
         stamps = self.seq.timestamps_s
@@ -80,9 +90,9 @@ class PlusSequencePlayer(Source):
             if io.stopping():
                 return
             stamp_ns = round(float(stamps[i]) * 1e9)
-            axial, lateral = (float(v) for v in np.linalg.norm(self.image_to_probe[:3, 1::-1], axis=0))
+            axial, lateral = (float(v) for v in np.linalg.norm(image_to_probe[:3, 1::-1], axis=0))
             if ok[i]:
-                pose, axial, lateral = rigid_probe_pose(probe_to_ref[i] @ self.image_to_probe, rows, cols)
+                pose, axial, lateral = rigid_probe_pose(probe_to_ref[i] @ image_to_probe, rows, cols)
                 io.emit("probe_pose", pose_message(pose, stamp_ns, cfg.frame_id))
             io.emit("image_info", UsImageInfo(
                 header=header(stamp_ns, "probe"), geometry="linear", axial_spacing_m=axial / 1e3,
