@@ -6,10 +6,11 @@ over the 8 around it with trilinear weights, PLUS's ``LINEAR``; holes are filled
 pixel under it, weighted by ``1 - distance / radius``). Modes: mean, max, latest, and
 confidence-weighted (weights, e.g. a confidence map, scale each pixel's vote).
 
-Speed: a frame is a plane, so along the grid axis closest to its normal it touches only a few
-voxels per column. Votes are summed with ``bincount`` in a small local grid (the frame's footprint
-times those few layers), then added once per touched voxel; that avoids both ``np.add.at`` and a
-``bincount`` over the whole volume, the slow parts of a plain numpy scatter
+Speed: a sum does not care about order, so the mean and confidence modes keep each frame's votes
+(voxel index, value, weight) and add ~64 frames at once with one ``bincount`` over the grid. Max and
+latest reduce a frame in a small local grid instead: a frame is a plane, so along the grid axis
+closest to its normal it spans only a few voxels per column. Both avoid ``np.add.at`` and a
+grid-sized ``bincount`` per frame, the slow parts of a plain numpy scatter
 (benchmarks/bench_compounding.py).
 
 Coordinates: ``world_from_image`` maps a pixel ``[col, row, 0, 1]`` to mm in the reference frame

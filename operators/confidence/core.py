@@ -139,7 +139,6 @@ class ConfidenceMap:
         to_src_a = (ua >= 0) & source[self._b]
         to_src_b = (ub >= 0) & source[self._a]
         self._rhs_edges = (np.flatnonzero(to_src_a), ua[to_src_a], np.flatnonzero(to_src_b), ub[to_src_b])
-        self._unknown_of_node = number
         m = unknown.size
         # Lower triangle of the reduced Laplacian in CSC: data position k holds entry order[k] of
         # [off-diagonal..., diagonal...]; duplicates cannot occur, each pair is one edge.
