@@ -252,12 +252,16 @@ def shadow_fraction(frame: Any, patient: Patient, pose: FloatArray, probe: Any) 
 
 
 def frames_of(patient: Patient, poses: list[tuple[FloatArray, float]]) -> tuple[FloatArray, NDArray[np.bool_]]:
-    from simrig.ultrasound import ProbeGeometry, render_frame
+    """The frames as the flow's emulator renders them (``UsEmulator`` defaults): this subject's
+    session settings (gain, TGC, dynamic range, gel) and receiver noise, both seeded from it."""
+    from simrig.ultrasound import ProbeGeometry, draw_session_settings, render_frame
 
-    probe = ProbeGeometry.linear()
+    session_rng = np.random.default_rng(np.random.SeedSequence([patient.seed % 2**63, 0, 0x5E55]))
+    probe = draw_session_settings(ProbeGeometry.linear(), session_rng)  # as UsEmulator.setup draws it
+    noise_rng = np.random.default_rng(np.random.SeedSequence([patient.seed % 2**63, 0x4015E]))
     fractions, labels = [], []
     for pose, force_n in poses:
-        frame = render_frame(patient, pose, probe, force_n=max(force_n, 0.0))
+        frame = render_frame(patient, pose, probe, force_n=max(force_n, 0.0), noise_rng=noise_rng)
         fractions.append(shadow_fraction(frame, patient, pose, probe))
         labels.append(patient.vertebra_at(float(pose[0, 3]), float(pose[1, 3]))[0])
     return np.array(fractions), np.array(labels, dtype=bool)
