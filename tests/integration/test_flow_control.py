@@ -5,6 +5,7 @@ has ended."""
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -57,6 +58,18 @@ class Received:
             return self.cond.wait_for(lambda: len(self.sequences) >= n, timeout_s)
 
 
+def _ack(consumer_session: zenoh.Session, consumer: str, key: str, ack: Ack) -> None:
+    """Put an acknowledgement once the producer's subscription to it has reached the router (in a
+    flow the start barrier guarantees that; here the producer was declared a moment ago)."""
+    pub = consumer_session.declare_publisher(ack_key(NS, consumer, key))
+    deadline = time.monotonic() + 10
+    while not pub.matching_status.matching:
+        assert time.monotonic() < deadline, "the producer's acknowledgement subscription never arrived"
+        time.sleep(0.005)
+    pub.put(ack.encode())
+    pub.undeclare()
+
+
 def _publish_in_thread(pub: SequencedPublisher, count: int) -> tuple[threading.Thread, list[int]]:
     done: list[int] = []
 
@@ -76,12 +89,16 @@ def test_a_publisher_waits_a_window_ahead_of_its_consumer_and_goes_on_when_ackno
     sub = consumer.declare_subscriber(KEY, live)
     waits: list[str] = []
     pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 4}, on_wait=waits.append))
+    deadline = time.monotonic() + 10
+    while not pub._publisher.matching_status.matching:  # the consumer's subscription has reached the router
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
     thread, done = _publish_in_thread(pub, 10)
     assert live.wait_count(4)
     thread.join(1.0)
     assert thread.is_alive() and len(done) == 4  # a window of 4 and no acknowledgement: it waits
     assert waits and waits[-1] == f"c to take {KEY}"
-    consumer.put(ack_key(NS, "c", KEY), Ack(0, 6, 0).encode())  # handled through 6: room up to 10
+    _ack(consumer, "c", KEY, Ack(0, 6, 0))  # handled through 6: room up to 10
     thread.join(10.0)
     assert not thread.is_alive() and live.wait_count(10)
     assert live.sequences == list(range(1, 11))
@@ -94,10 +111,10 @@ def test_a_restarted_consumer_gets_what_its_predecessor_had_not_handled(sessions
     pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 100}, retain=True))
     for _ in range(8):
         pub.put(b"y" * 8)
-    consumer.put(ack_key(NS, "c", KEY), Ack(0, 3, 0).encode())  # the first instance handled 1..3, then died
+    _ack(consumer, "c", KEY, Ack(0, 3, 0))  # the first instance handled 1..3, then died
     resent = Received()
     sub = consumer.declare_subscriber(resend_key(NS, "c", KEY), resent)
-    consumer.put(ack_key(NS, "c", KEY), Ack(0, 0, 1).encode())  # instance 1 asks for what is missing
+    _ack(consumer, "c", KEY, Ack(0, 0, 1))  # instance 1 asks for what is missing
     for _ in range(500):  # until the request has arrived: the node's loop calls serve(); here the test does
         pub.serve()
         if resent.wait_count(1, timeout_s=0.02):
@@ -114,7 +131,7 @@ def test_nobody_waits_for_a_consumer_that_has_ended(sessions: Sessions) -> None:
     pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 2}))
     pub.put(b"z")
     pub.put(b"z")
-    consumer.put(ack_key(NS, "c", KEY), Ack.gone(0).encode())
+    _ack(consumer, "c", KEY, Ack.gone(0))
     thread, done = _publish_in_thread(pub, 20)
     thread.join(10.0)
     assert not thread.is_alive() and len(done) == 20
@@ -146,9 +163,9 @@ def test_while_one_key_waits_the_process_still_re_sends_on_its_other_keys(sessio
     thread, done = _publish_in_thread(images, 1)  # a is one behind: this put waits
     thread.join(0.3)
     assert thread.is_alive()
-    consumer.put(ack_key(NS, "f", other_key), Ack(0, 0, 1).encode())  # the restarted filter asks
+    _ack(consumer, "f", other_key, Ack(0, 0, 1))  # the restarted filter asks
     assert resent.wait_count(3), "no re-send while the image key waited"
     assert resent.sequences == [1, 2, 2]
-    consumer.put(ack_key(NS, "a", KEY), Ack(0, 1, 0).encode())
+    _ack(consumer, "a", KEY, Ack(0, 1, 0))
     thread.join(10.0)
     assert not thread.is_alive() and done == [1]
