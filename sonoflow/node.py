@@ -157,8 +157,8 @@ class _Consumed:
 
     last_seen: tuple[int, int] = (-1, 0)
     """(producer instance, sequence) of the newest message taken in (later duplicates are dropped)."""
-    in_merge: deque[tuple[int, int]] = field(default_factory=deque)
-    """(instance, sequence) of messages in the stamp merge, oldest first."""
+    in_merge: deque[tuple[int, int] | None] = field(default_factory=deque)
+    """(instance, sequence) of messages in the stamp merge, oldest first (None: a foreign one)."""
     released: int = 0
     handled: tuple[int, int] = (0, 0)
     acked: tuple[int, int] = (0, 0)
@@ -395,7 +395,8 @@ class Node:
         for port, state in self.consumed.items():
             released = self.host.merge.released[port]
             while state.released < released and state.in_merge:
-                state.handled = state.in_merge.popleft()
+                seq = state.in_merge.popleft()
+                state.handled = seq if seq is not None else state.handled
                 state.released += 1
             if state.handled != state.acked:
                 state.acked = state.handled
@@ -514,10 +515,8 @@ class Node:
         if self.host.ctx.finished:
             self._handled_at_once(port, seq)
             return
-        if self.sim and seq is not None:
-            self.consumed[port].in_merge.append(seq)
-        elif self.sim:
-            self.consumed[port].released -= 1  # a foreign message: passes through the merge unacknowledged
+        if self.sim:
+            self.consumed[port].in_merge.append(seq)  # None: a foreign publisher's, nothing to acknowledge
         self._publish(self.host.push(port, msg))
 
     def _handled_at_once(self, port: str, seq: tuple[int, int] | None) -> None:
