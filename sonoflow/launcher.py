@@ -235,7 +235,10 @@ class Launcher:
                 self.zygote.close()
             for sub in subs:
                 sub.undeclare()
-            session.close()
+            try:
+                session.close()
+            except zenoh.ZError as exc:  # e.g. a frozen outside subscriber still holds BLOCK traffic
+                self.console.line(f"warning: the router did not close cleanly: {exc}")
             marker.unlink(missing_ok=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
