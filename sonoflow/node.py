@@ -592,7 +592,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"flow {flow.name!r} has no operator {args.operator!r}", file=sys.stderr)
         return EXIT_SETUP_FAILED
     session = open_client(args.connect)  # until it is open, SIGTERM (the launcher's death) just ends us
-    signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
+
+    def on_term(*_: Any) -> None:
+        if args.parent_pid and os.getppid() != args.parent_pid:
+            os._exit(EXIT_FAILED)  # the launcher (and its router) died: nobody to stop gracefully for
+        stop_event.set()
+
+    signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, lambda *_: stop_event.set())
     node: Node | None = None
     phase = "setup"
