@@ -17,13 +17,14 @@ automatically, with no labels, so ours and the real ones are measured alike:
 from __future__ import annotations
 
 import re
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
+
+from operators.plus import sequence as plus_sequence
 
 U8 = NDArray[np.uint8]
 
@@ -51,25 +52,11 @@ class RealSequence:
 
 
 def read_metaimage(path: Path) -> tuple[dict[str, str], U8]:
-    """Header fields and voxels ``(frames, rows, cols)`` of an 8-bit MetaImage (.mha, optionally zlib)."""
-    raw = Path(path).read_bytes()
-    marker = b"ElementDataFile = LOCAL"
-    end = raw.index(marker) + len(marker)
-    end = raw.index(b"\n", end) + 1
-    header: dict[str, str] = {}
-    for line in raw[:end].decode("latin-1").splitlines():
-        key, sep, value = line.partition("=")
-        if sep:
-            header[key.strip()] = value.strip()
+    """Header fields and voxels ``(frames, rows, cols)`` of an 8-bit MetaImage (the PLUS reader's)."""
+    header, voxels = plus_sequence.read_metaimage(path)
     if header.get("ElementType") != "MET_UCHAR":
         raise ValueError(f"{path}: only MET_UCHAR images are read, got {header.get('ElementType')}")
-    dims = [int(v) for v in header["DimSize"].split()]
-    data = raw[end:]
-    if header.get("CompressedData", "False").lower() == "true":
-        data = zlib.decompress(data)
-    cols, rows = dims[0], dims[1]
-    frames = dims[2] if len(dims) > 2 else 1
-    return header, np.frombuffer(data, dtype=np.uint8, count=cols * rows * frames).reshape(frames, rows, cols)
+    return header, voxels.astype(np.uint8, copy=False)
 
 
 def pixel_spacing_mm(config_xml: Path) -> tuple[float, float]:
