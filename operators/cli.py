@@ -1,10 +1,21 @@
 """The operators' subcommands of ``sonoflow`` (entry point ``sonoflow.commands``):
-``confidence`` (a confidence map of an image) and ``compound`` (a PLUS sequence into a volume)."""
+``confidence`` (a confidence map of an image) and ``compound`` (a PLUS sequence into a volume), and
+the groups ``dataset``, ``train`` and ``evaluate``, whose verbs each operator package adds from its
+own ``cli.py`` (``register(sub, groups)``), so one package's commands never touch another's file."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
+import pkgutil
 from pathlib import Path
+
+GROUPS = {
+    "dataset": "generate a seeded, reproducible dataset",
+    "train": "train a model on the CPU and write its weights with their metadata",
+    "evaluate": "run an evaluation of the seed's protocols and print its tables",
+}
 
 
 def cmd_confidence(args: argparse.Namespace) -> int:
@@ -58,3 +69,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--spacing-mm", type=float, help="override the config's output spacing")
     c.add_argument("--method", choices=["pixel", "voxel"], help="override the config's interpolation")
     c.set_defaults(func=cmd_compound)
+
+    groups: dict[str, argparse._SubParsersAction] = {}
+    for name, text in GROUPS.items():
+        group = sub.add_parser(name, help=text)
+        groups[name] = group.add_subparsers(dest=f"{name}_what", required=True, metavar="WHAT")
+    import operators
+
+    for info in sorted(pkgutil.iter_modules(operators.__path__), key=lambda m: m.name):
+        if info.ispkg and importlib.util.find_spec(f"operators.{info.name}.cli") is not None:
+            importlib.import_module(f"operators.{info.name}.cli").register(sub, groups)
