@@ -1,0 +1,148 @@
+"""``sonoflow augment``: apply an augmentation to your own image and bone mask, or draw a grid of them,
+to see what a transform does before training with it. Heavy imports stay inside the command."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+HELP_PARAM = ("override a parameter: NAME=VALUE fixes a range at VALUE, NAME=LO,HI sets it; "
+              "TRANSFORM.NAME=... targets one transform when several are given (repeatable)")
+
+
+def parse_params(items: list[str], names: list[str]) -> dict[str, dict[str, Any]]:
+    """``["d_probe_px=60", "snr.i_b=1,1.4"]`` -> per-transform overrides; a bare NAME goes to every
+    transform that has it, and to none is an error."""
+    from operators.augment import AugmentError, parameters
+
+    out: dict[str, dict[str, Any]] = {n: {} for n in names}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not raw:
+            raise AugmentError(f"--param {item!r}: expected NAME=VALUE or NAME=LO,HI")
+        values = [v.strip() for v in raw.split(",")]
+        value: Any = values[0] if len(values) == 1 else values
+        target, _, param = key.rpartition(".")
+        if target and target not in names:
+            raise AugmentError(f"--param {item!r}: {target!r} is not one of the transforms given ({', '.join(names)})")
+        hits = [n for n in ([target] if target else names) if param in parameters(n)]
+        if not hits:
+            known = "; ".join(f"{n}: {', '.join(parameters(n))}" for n in names)
+            raise AugmentError(f"--param {item!r}: no transform given has a parameter {param!r} ({known})")
+        for n in hits:
+            out[n][param] = value
+    return out
+
+
+def describe(params: Any) -> str:
+    """A short caption of a draw: its numbers, 3 significant digits."""
+    import dataclasses
+
+    parts = []
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if f.name in ("d_probe_px", "r_i", "i_b", "i_bg", "angle_deg", "dx_frac", "dy_frac", "scale",
+                      "shear_x_deg", "shear_y_deg", "factor"):
+            parts.append(f"{f.name}={value:.3g}")
+    return " ".join(parts)
+
+
+def cmd_augment(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import cv2
+    import numpy as np
+
+    from operators.augment import REGISTRY, AugmentError, Compose, NoBoneError, make_transform, parameters
+    from operators.augment.figure import grid_figure
+
+    if args.list:
+        for name in sorted(REGISTRY):
+            cls = REGISTRY[name]
+            kind = "physics, needs a bone mask" if cls.needs_bone else "classical"
+            defaults = ", ".join(f"{k}={v}" for k, v in parameters(name).items())
+            print(f"{name:14s} ({kind}): {defaults}")
+        return 0
+    if args.image is None or not args.transform or args.out is None:
+        print("error: give IMAGE, --transform NAME and --out OUT.png (or --list)")
+        return 2
+    image = cv2.imread(args.image, cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        print(f"error: {args.image}: not an image OpenCV can read")
+        return 2
+    mask = None
+    if args.mask is not None:
+        mask = cv2.imread(args.mask, cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            print(f"error: {args.mask}: not an image OpenCV can read")
+            return 2
+        if mask.shape != image.shape:
+            print(f"error: {args.mask}: mask is {mask.shape[1]}x{mask.shape[0]}, "
+                  f"image {args.image} is {image.shape[1]}x{image.shape[0]}")
+            return 2
+    try:
+        overrides = parse_params(args.param, args.transform)
+        transforms = tuple(make_transform(n, **{**overrides[n], "p": 1.0}) for n in args.transform)
+    except AugmentError as exc:
+        print(f"error: {exc}")
+        return 2
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if args.grid:
+        try:
+            figure, notes = grid_figure(image, mask, transforms, args.grid, rng, on_no_bone=args.no_bone)
+        except NoBoneError as exc:
+            print(f"error: {args.mask or args.image}: {exc} (--no-bone skip shows the image unchanged)")
+            return 1
+        for note in notes:
+            print(note)
+        if not cv2.imwrite(str(out), figure):
+            print(f"error: could not write {out}")
+            return 2
+        print(f"wrote {out} ({len(transforms)} transform(s) x {args.grid} draws, seed {args.seed})")
+        return 0
+    compose = Compose(transforms, args.no_bone)
+    draws = compose.draw(rng)
+    try:
+        result = compose.apply(image, mask, draws)
+    except NoBoneError as exc:
+        print(f"error: {args.mask or args.image}: {exc} (--no-bone skip writes the image unchanged)")
+        return 1
+    for name, reason in result.skipped:
+        print(f"skipped {name}: {reason}")
+    if not cv2.imwrite(str(out), result.image):
+        print(f"error: could not write {out}")
+        return 2
+    if args.out_mask is not None:
+        if result.mask is None:
+            print("error: --out-mask needs --mask")
+            return 2
+        Path(args.out_mask).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(args.out_mask), result.mask)
+    for d in draws:
+        print(f"{d.name}: {describe(d.params) or '(no parameters)'}{'' if d.name in result.applied else ' (skipped)'}")
+    print(f"wrote {out}" + (f" and {args.out_mask}" if args.out_mask else ""))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
+    """Add ``sonoflow augment``."""
+    p = sub.add_parser("augment", help="apply a (physics-inspired) ultrasound augmentation to an image and mask",
+                       description="Seed ch. 7: deformation, reverberation and snr need a bone mask (> 0 = bone); "
+                                   "rotation, translation, scaling, shearing, brightness, hflip, vflip do not. "
+                                   "vflip is physically wrong (ch. 7.1.2) and shown for comparison only.")
+    p.add_argument("image", nargs="?", help="a grey B-mode image (rows = depth from the transducer)")
+    p.add_argument("--mask", help="its bone mask (same size; > 0 is bone)")
+    p.add_argument("--transform", action="append", default=[], metavar="NAME",
+                   help="transform to apply (repeat to chain them in order); --list shows them")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help=HELP_PARAM)
+    p.add_argument("--seed", type=int, default=0, help="seed of the draw (same seed, same output)")
+    p.add_argument("--out", help="OUT.png: the augmented image, or the grid with --grid")
+    p.add_argument("--out-mask", help="OUT_MASK.png: the mask warped with the image")
+    p.add_argument("--grid", type=int, nargs="?", const=6, default=0, metavar="N",
+                   help="write a grid: the original and N draws (default 6) per transform, mask outlined")
+    p.add_argument("--no-bone", choices=["error", "skip"], default="error",
+                   help="a physics transform on an image without bone label: refuse (default) or skip")
+    p.add_argument("--list", action="store_true", help="list the transforms and their default parameters")
+    p.set_defaults(func=cmd_augment)

@@ -1,0 +1,103 @@
+"""SNR modification (seed ch. 7.2.3, eq. 7.3, Fig. 7.5).
+
+The local energy LE of the monogenic signal (min-max normalised) says how much of each pixel is
+coherent signal. That share of the image is scaled by ``i_b`` in bone and ``i_bg`` in the background,
+the rest is kept:
+
+    out = image * ((1 - LE) + LE * (i_b * W_b + i_bg * (1 - W_b)))
+
+with W_b the bone label, dilated by ``bone_margin_px`` (the echo around the labelled surface) and
+softened. i_b = i_bg = 1 is the identity; i_b > i_bg raises the bone against the background, and
+i_b < i_bg lowers it. Table 7.1 draws both from 0.7-1.4.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from operators.augment.base import (
+    AugmentError,
+    Image,
+    Mask,
+    Transform,
+    as_float,
+    bone_of,
+    check_image,
+    check_mask,
+    in_range,
+    like,
+    register,
+    uniform,
+)
+from operators.augment.monogenic import local_energy
+
+
+@dataclass(frozen=True)
+class SnrParams:
+    i_b: float
+    i_bg: float
+    wavelengths_px: tuple[float, ...] = (15.0,)
+    sigma_on_f: float = 0.41
+    bone_margin_px: int = 3
+
+
+def bone_weight(bone: NDArray[np.bool_], margin_px: int) -> NDArray[np.float32]:
+    """The bone label grown by ``margin_px`` and softened over about half that, in [0, 1]."""
+    weight = bone.astype(np.float32)
+    if margin_px > 0:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+        grown = cv2.dilate(weight, kernel)
+        weight = np.asarray(cv2.GaussianBlur(grown, (0, 0), max(margin_px / 2.0, 0.5)), np.float32)
+    return np.clip(weight, 0.0, 1.0)
+
+
+def snr_gain(image: Image, bone: NDArray[np.bool_], params: SnrParams) -> NDArray[np.float32]:
+    le = local_energy(as_float(image), params.wavelengths_px, params.sigma_on_f)
+    wb = bone_weight(bone, params.bone_margin_px)
+    scale = np.float32(params.i_bg) + np.float32(params.i_b - params.i_bg) * wb
+    return np.float32(1.0) + le * (scale - np.float32(1.0))
+
+
+def modify_snr(image: Image, mask: Mask, params: SnrParams) -> tuple[Image, Mask]:
+    check_image(image)
+    check_mask(image, mask)
+    bone = bone_of(mask, "snr")
+    if params.i_b < 0 or params.i_bg < 0:
+        raise AugmentError(f"snr: i_b={params.i_b}, i_bg={params.i_bg} must be >= 0")
+    if params.i_b == 1.0 and params.i_bg == 1.0:
+        return image.copy(), None if mask is None else mask.copy()
+    out = as_float(image) * snr_gain(image, bone, params)
+    return like(out, image), None if mask is None else mask.copy()
+
+
+@register
+@dataclass(frozen=True)
+class Snr(Transform):
+    """Bone and background energy scaled by i_b and i_bg, each drawn uniformly (Table 7.1: 0.7-1.4)."""
+
+    name = "snr"
+    needs_bone = True
+    p: float = 0.25
+    i_b: tuple[float, float] = (0.7, 1.4)
+    i_bg: tuple[float, float] = (0.7, 1.4)
+    wavelength_px: float = 15.0
+    sigma_on_f: float = 0.41
+    bone_margin_px: int = 3
+
+    def validate(self) -> None:
+        in_range(self.name, "i_b", self.i_b, 0.0, 10.0)
+        in_range(self.name, "i_bg", self.i_bg, 0.0, 10.0)
+        if self.wavelength_px < 2.0 or not 0.0 < self.sigma_on_f < 1.0 or self.bone_margin_px < 0:
+            raise AugmentError(f"{self.name}: wavelength_px >= 2, 0 < sigma_on_f < 1, bone_margin_px >= 0 needed, "
+                               f"got {self.wavelength_px}, {self.sigma_on_f}, {self.bone_margin_px}")
+
+    def draw(self, rng: np.random.Generator) -> SnrParams:
+        return SnrParams(uniform(rng, self.i_b), uniform(rng, self.i_bg), (self.wavelength_px,), self.sigma_on_f,
+                         self.bone_margin_px)
+
+    def apply(self, image: Image, mask: Mask, params: SnrParams) -> tuple[Image, Mask]:
+        return modify_snr(image, mask, params)
