@@ -113,15 +113,17 @@ def deform(image: Image, mask: Mask, params: DeformationParams) -> tuple[Image, 
         return image.copy(), None if mask is None else mask.copy()
     rows, cols = image.shape
     map_y = np.arange(rows, dtype=np.float32)[:, None] + offset
-    map_x = np.broadcast_to(np.arange(cols, dtype=np.float32)[None, :], (rows, cols))
-    warped = cv2.remap(as_float(image), np.ascontiguousarray(map_x), map_y, cv2.INTER_LINEAR,
+    map_x = np.ascontiguousarray(np.broadcast_to(np.arange(cols, dtype=np.float32)[None, :], (rows, cols)))
+    warped = cv2.remap(as_float(image), map_x, map_y, cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE)
     assert mask is not None  # bone_of checked it
-    src_row = np.rint(map_y).astype(np.intp)
-    inside = src_row < rows
-    out_mask = np.zeros_like(mask)
-    col = np.broadcast_to(np.arange(cols)[None, :], (rows, cols))
-    out_mask[inside] = mask[src_row[inside], col[inside]]
+    # nearest = the map rounded half to even (np.rint); rows read past the bottom get no bone
+    native = mask.dtype in (np.uint8, np.uint16, np.int16, np.float32)
+    src = mask if native else (mask > 0).astype(np.uint8)
+    out_mask = cv2.remap(src, map_x, map_y, cv2.INTER_NEAREST,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if not native:
+        out_mask = np.where(out_mask > 0, mask.max(), np.zeros((), mask.dtype)).astype(mask.dtype)
     return like(warped, image), out_mask
 
 

@@ -7,14 +7,21 @@ phase (a bright line, an edge) and low in speckle of another scale: the "signal"
 
 The image is mirrored at its borders before the FFT so the periodic wrap of the transform does not
 make the skin and the deep shadow meet; the padded size is 5-smooth (fast for pocketfft).
+
+The transforms run in single precision through ``scipy.fft`` (pocketfft, one worker) by default:
+numpy's ``numpy.fft`` computes the same transforms (``backend="numpy"``, kept and tested) but runs
+its 2-D transforms as loops of 1-D ones, several times slower at 256x256 (benchmarks/bench_augment.py
+prints both).
 """
 
 from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import Literal
 
 import numpy as np
+import scipy.fft
 from numpy.typing import NDArray
 
 from operators.augment.base import AugmentError
@@ -36,9 +43,12 @@ def smooth_length(n: int) -> int:
     return best
 
 
+FftBackend = Literal["scipy", "numpy"]
+
+
 @lru_cache(maxsize=32)
 def _filters(rows: int, cols: int, wavelengths_px: tuple[float, ...], sigma_on_f: float
-             ) -> tuple[tuple[NDArray[np.float64], NDArray[np.complex128], NDArray[np.complex128]], ...]:
+             ) -> tuple[tuple[NDArray[np.float32], NDArray[np.complex64], NDArray[np.complex64]], ...]:
     """Per scale: the log-Gabor radial filter on the rfft grid, and its two Riesz-weighted copies."""
     u = np.fft.rfftfreq(cols)[None, :]
     v = np.fft.fftfreq(rows)[:, None]
@@ -50,13 +60,15 @@ def _filters(rows: int, cols: int, wavelengths_px: tuple[float, ...], sigma_on_f
     for wavelength in wavelengths_px:
         log_gabor = np.exp(-(np.log(radius * wavelength) ** 2) / denom)
         log_gabor[0, 0] = 0.0  # no DC: the filter is a band-pass
-        out.append((log_gabor, log_gabor * riesz1, log_gabor * riesz2))
+        out.append((log_gabor.astype(np.float32), (log_gabor * riesz1).astype(np.complex64),
+                    (log_gabor * riesz2).astype(np.complex64)))
     return tuple(out)
 
 
-def monogenic(image: NDArray[np.floating], wavelengths_px: tuple[float, ...] = (15.0,), sigma_on_f: float = 0.41
-              ) -> list[tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]]:
-    """(f_e, f_o1, f_o2) per scale, on the image's grid."""
+def monogenic(image: NDArray[np.floating], wavelengths_px: tuple[float, ...] = (15.0,), sigma_on_f: float = 0.41,
+              backend: FftBackend = "scipy") -> list[tuple[NDArray[np.float32], NDArray[np.float32],
+                                                           NDArray[np.float32]]]:
+    """(f_e, f_o1, f_o2) per scale, on the image's grid (float32)."""
     if image.ndim != 2:
         raise AugmentError(f"monogenic: expected a 2-D image, got shape {image.shape}")
     if not wavelengths_px or min(wavelengths_px) < 2.0:
@@ -67,21 +79,34 @@ def monogenic(image: NDArray[np.floating], wavelengths_px: tuple[float, ...] = (
     pad = math.ceil(max(wavelengths_px))
     prow, pcol = smooth_length(rows + 2 * pad), smooth_length(cols + 2 * pad)
     top, left = (prow - rows) // 2, (pcol - cols) // 2
-    padded = np.pad(image.astype(np.float64, copy=False), ((top, prow - rows - top), (left, pcol - cols - left)),
+    padded = np.pad(image.astype(np.float32, copy=False), ((top, prow - rows - top), (left, pcol - cols - left)),
                     mode="symmetric")
-    spectrum = np.fft.rfft2(padded)
+    if backend == "scipy":
+        spectrum = scipy.fft.rfft2(padded, workers=1)
+
+        def inverse(s: NDArray[np.complex64]) -> NDArray[np.float32]:
+            return np.asarray(scipy.fft.irfft2(s, s=(prow, pcol), workers=1), np.float32)
+    elif backend == "numpy":
+        spectrum = np.fft.rfft2(padded)
+
+        def inverse(s: NDArray[np.complex64]) -> NDArray[np.float32]:
+            return np.asarray(np.fft.irfft2(s, s=(prow, pcol)), np.float32)
+    else:
+        raise AugmentError(f"monogenic: backend={backend!r}: expected 'scipy' or 'numpy'")
     crop = (slice(top, top + rows), slice(left, left + cols))
     parts = []
     for even, odd1, odd2 in _filters(prow, pcol, tuple(float(w) for w in wavelengths_px), float(sigma_on_f)):
-        parts.append(tuple(np.fft.irfft2(spectrum * f, s=(prow, pcol))[crop] for f in (even, odd1, odd2)))
-    return parts  # type: ignore[return-value]
+        fe, fo1, fo2 = (inverse(spectrum * f)[crop] for f in (even, odd1, odd2))
+        parts.append((fe, fo1, fo2))
+    return parts
 
 
-def local_energy(image: NDArray[np.floating], wavelengths_px: tuple[float, ...] = (15.0,), sigma_on_f: float = 0.41
-                 ) -> NDArray[np.float32]:
+def local_energy(image: NDArray[np.floating], wavelengths_px: tuple[float, ...] = (15.0,), sigma_on_f: float = 0.41,
+                 backend: FftBackend = "scipy") -> NDArray[np.float32]:
     """LE (eq. 7.3) summed over scales, min-max normalised to [0, 1] (all zeros on a flat image)."""
-    energy = sum(fe**2 + fo1**2 + fo2**2 for fe, fo1, fo2 in monogenic(image, wavelengths_px, sigma_on_f))
-    energy = np.asarray(energy)
+    energy = np.zeros(image.shape, np.float32)
+    for fe, fo1, fo2 in monogenic(image, wavelengths_px, sigma_on_f, backend):
+        energy += fe * fe + fo1 * fo1 + fo2 * fo2
     lo, hi = float(energy.min()), float(energy.max())
     if hi - lo <= 1e-12 * max(1.0, hi):
         return np.zeros(image.shape, np.float32)

@@ -211,6 +211,15 @@ def test_snr_identity_and_contrast() -> None:
     assert np.array_equal(up > 0, image > 0)  # a gain, not an offset: black stays black
 
 
+def test_numpy_and_scipy_ffts_agree() -> None:
+    image, _ = phantom(seed=5)
+    a = local_energy(image.astype(np.float32), backend="scipy")
+    b = local_energy(image.astype(np.float32), backend="numpy")
+    assert np.abs(a - b).max() < 1e-4
+    with pytest.raises(AugmentError, match="backend='fftw'"):
+        local_energy(image.astype(np.float32), backend="fftw")  # type: ignore[arg-type]
+
+
 def test_smooth_length() -> None:
     assert [smooth_length(n) for n in (1, 7, 17, 250, 257, 286)] == [1, 8, 18, 250, 270, 288]
 
