@@ -54,6 +54,7 @@ def cmd_augment(args: argparse.Namespace) -> int:
     import numpy as np
 
     from operators.augment import REGISTRY, AugmentError, Compose, NoBoneError, make_transform, parameters
+    from operators.augment.deformation import DeformationParams, effective_d_probe_px
     from operators.augment.figure import grid_figure
 
     if args.list:
@@ -80,6 +81,9 @@ def cmd_augment(args: argparse.Namespace) -> int:
             print(f"error: {args.mask}: mask is {mask.shape[1]}x{mask.shape[0]}, "
                   f"image {args.image} is {image.shape[1]}x{image.shape[0]}")
             return 2
+    if args.crop_rows:
+        image = image[: args.crop_rows]
+        mask = None if mask is None else mask[: args.crop_rows]
     try:
         overrides = parse_params(args.param, args.transform)
         transforms = tuple(make_transform(n, **{**overrides[n], "p": 1.0}) for n in args.transform)
@@ -91,13 +95,14 @@ def cmd_augment(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.grid:
         try:
-            figure, notes = grid_figure(image, mask, transforms, args.grid, rng, on_no_bone=args.no_bone)
+            figure, notes = grid_figure(image, mask, transforms, args.grid, rng, on_no_bone=args.no_bone,
+                                        height_px=args.tile_px)
         except NoBoneError as exc:
             print(f"error: {args.mask or args.image}: {exc} (--no-bone skip shows the image unchanged)")
             return 1
         for note in notes:
             print(note)
-        if not cv2.imwrite(str(out), figure):
+        if not cv2.imwrite(str(out), figure, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
             print(f"error: could not write {out}")
             return 2
         print(f"wrote {out} ({len(transforms)} transform(s) x {args.grid} draws, seed {args.seed})")
@@ -121,7 +126,12 @@ def cmd_augment(args: argparse.Namespace) -> int:
         Path(args.out_mask).parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(args.out_mask), result.mask)
     for d in draws:
-        print(f"{d.name}: {describe(d.params) or '(no parameters)'}{'' if d.name in result.applied else ' (skipped)'}")
+        note = "" if d.name in result.applied else " (skipped)"
+        if isinstance(d.params, DeformationParams) and mask is not None and (mask > 0).any() and not note:
+            applied = effective_d_probe_px(mask > 0, d.params.d_probe_px, d.params.max_strain)
+            note = f" ({applied:.3g} applied: at most max_strain of the shallowest bone depth)" if (
+                applied < d.params.d_probe_px) else ""
+        print(f"{d.name}: {describe(d.params) or '(no parameters)'}{note}")
     print(f"wrote {out}" + (f" and {args.out_mask}" if args.out_mask else ""))
     return 0
 
@@ -142,7 +152,10 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     p.add_argument("--out-mask", help="OUT_MASK.png: the mask warped with the image")
     p.add_argument("--grid", type=int, nargs="?", const=6, default=0, metavar="N",
                    help="write a grid: the original and N draws (default 6) per transform, mask outlined")
+    p.add_argument("--tile-px", type=int, default=256, metavar="H", help="grid tile height in pixels (default 256)")
     p.add_argument("--no-bone", choices=["error", "skip"], default="error",
                    help="a physics transform on an image without bone label: refuse (default) or skip")
+    p.add_argument("--crop-rows", type=int, default=0, metavar="N",
+                   help="keep only the first N rows (the shallow part of a deep frame) of image and mask")
     p.add_argument("--list", action="store_true", help="list the transforms and their default parameters")
     p.set_defaults(func=cmd_augment)

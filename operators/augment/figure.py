@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from operators.augment.base import Compose, Mask, NoBonePolicy, Transform
+from operators.augment.deformation import DeformationParams, effective_d_probe_px
 
 CAPTION_PX = 18
 OUTLINE_BGR = (0, 220, 255)
@@ -34,7 +35,9 @@ def tile(image: NDArray[np.generic], mask: Mask, caption: str, height_px: int) -
         contours, _ = cv2.findContours(small, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(bgr, contours, -1, OUTLINE_BGR, 1)
     head = np.full((CAPTION_PX, width_px, 3), 32, np.uint8)
-    font_scale = min(0.4, 0.9 * width_px / max(1, 8 * len(caption)))
+    font_scale = 0.4
+    while font_scale > 0.2 and cv2.getTextSize(caption, cv2.FONT_HERSHEY_SIMPLEX, font_scale, 1)[0][0] > width_px - 6:
+        font_scale -= 0.02
     cv2.putText(head, caption, (3, CAPTION_PX - 5), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (240, 240, 240), 1,
                 cv2.LINE_AA)
     return np.vstack([head, bgr])
@@ -54,6 +57,10 @@ def grid_figure(image: NDArray[np.generic], mask: Mask, transforms: Sequence[Tra
             d = compose.draw(rng)
             result = compose.apply(image, mask, d)
             caption = describe(d[0].params) or t.name
+            if isinstance(d[0].params, DeformationParams) and mask is not None and (mask > 0).any():
+                applied = effective_d_probe_px(mask > 0, d[0].params.d_probe_px, d[0].params.max_strain)
+                if applied < d[0].params.d_probe_px:
+                    caption += f" ({applied:.3g} applied)"
             if result.skipped:
                 notes.append(f"skipped {t.name}: {result.skipped[0][1]}")
                 caption = "skipped: no bone"
