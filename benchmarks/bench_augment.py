@@ -3,9 +3,11 @@ albumentations and usaugment transforms, in one run. Goal: ours at most 5 ms per
 augmentation never slows CPU training.
 
 Run from the repository root: ``python benchmarks/bench_augment.py [--repeats 60] [--size 256]``.
-The process is pinned to one CPU, OpenCV to one thread, scipy.fft to one worker. Every call draws fresh parameters
-from a seeded generator (draw included). Columns: the fastest call (what the code costs on an idle
-core) and the median (what it cost on this machine now, shared with other work).
+The process is pinned to one CPU, OpenCV to one thread, scipy.fft to one worker. Every call draws
+fresh parameters from a seeded generator (draw included). Columns: the median CPU time of a call
+(process_time: what it costs on one core, not counting the time other processes held that core),
+and the median wall time (what it took on this machine now, shared with other work). Ours and the
+outside transforms run interleaved, call for call, so both see the same load.
 
 The outside transforms are not the same operations (none of them models probe pressure, a
 reverberation at twice the bone depth or a bone-versus-background SNR): they are the closest
@@ -61,15 +63,20 @@ def draw_and_apply(t: Transform, image: np.ndarray, mask: np.ndarray, rng: np.ra
     return t.apply(image, mask, t.draw(rng))
 
 
-def timed(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
-    for _ in range(3):
-        fn()
-    times = []
+def timed(fns: list[Callable[[], Any]], repeats: int) -> list[tuple[float, float]]:
+    """(median CPU ms, median wall ms) of each of ``fns``, called in turn ``repeats`` times."""
+    for fn in fns:
+        for _ in range(3):
+            fn()
+    cpu: list[list[float]] = [[] for _ in fns]
+    wall: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.min(times)), 1e3 * float(np.median(times))
+        for i, fn in enumerate(fns):
+            c0, w0 = time.process_time(), time.perf_counter()
+            fn()
+            cpu[i].append(time.process_time() - c0)
+            wall[i].append(time.perf_counter() - w0)
+    return [(1e3 * float(np.median(c)), 1e3 * float(np.median(w))) for c, w in zip(cpu, wall, strict=True)]
 
 
 def outside_transforms(image: np.ndarray, mask: np.ndarray) -> dict[str, list[tuple[str, Callable[[], Any]]]]:
@@ -140,26 +147,28 @@ def main() -> int:
           f"with bone mask; {args.repeats} calls each; numpy {np.__version__}, opencv {cv2.__version__}, "
           + ", ".join(versions) + "; load average {:.1f} {:.1f} {:.1f}".format(*os.getloadavg()))
     print()
-    print(f"| transform | ours min ms | ours median ms | <= {GOAL_MS:g} ms | nearest outside transform | "
-          "min ms | median ms |")
+    print(f"| transform | ours CPU ms | ours wall ms | CPU <= {GOAL_MS:g} ms | nearest outside transform | "
+          "CPU ms | wall ms |")
     print("|---|---:|---:|:-:|---|---:|---:|")
-    for name in sorted(REGISTRY):
-        t = make_transform(name, p=1.0)
-        if name == "scaling":
-            t = make_transform(name, scale=(0.9, 1.1))  # Table 7.1 fixes it at 1: time a real zoom
-        ours = timed(partial(draw_and_apply, t, image, mask, np.random.default_rng(0)), args.repeats)
-        rows: list[tuple[str, Callable[[], Any] | None]] = [*outside.get(name, [])] or [("(none)", None)]
-        for i, (label, call) in enumerate(rows):
-            theirs = timed(call, args.repeats) if call is not None else None
+    cases = [(name, make_transform(name, p=1.0)) for name in sorted(REGISTRY)]
+    cases[[n for n, _ in cases].index("scaling")] = ("scaling", make_transform("scaling", scale=(0.9, 1.1)))
+    half = make_transform("snr", le_downsample=2)
+    cases.insert([n for n, _ in cases].index("snr") + 1, ("snr le_downsample=2", half))
+    for name, t in cases:  # scaling: Table 7.1 fixes it at 1, so time a real zoom
+        theirs = outside.get(name, [])
+        ours, *others = timed([partial(draw_and_apply, t, image, mask, np.random.default_rng(0)),
+                               *(call for _, call in theirs)], args.repeats)
+        rows = [(label, f"{c:.2f} | {w:.2f}") for (label, _), (c, w) in zip(theirs, others, strict=True)]
+        for i, (label, figures) in enumerate(rows or [("(none)", " | ")]):
             head = (f"| {name} | {ours[0]:.2f} | {ours[1]:.2f} | {'yes' if ours[0] <= GOAL_MS else 'NO'} "
                     if i == 0 else "| | | | ")
-            tail = f"| {label} | {theirs[0]:.2f} | {theirs[1]:.2f} |" if theirs else f"| {label} | | |"
-            print(head + tail)
+            print(f"{head}| {label} | {figures} |")
     print()
     img32 = image.astype(np.float32)
-    for backend in ("scipy", "numpy"):
-        best, median = timed(partial(local_energy, img32, backend=backend), args.repeats)
-        print(f"local energy alone ({backend}.fft, float32): min {best:.2f} ms, median {median:.2f} ms")
+    backends = ("numpy", "scipy")
+    figures = timed([partial(local_energy, img32, backend=b) for b in backends], args.repeats)
+    for backend, (c, w) in zip(backends, figures, strict=True):
+        print(f"local energy alone ({backend}.fft, float32, interleaved): CPU {c:.2f} ms, wall {w:.2f} ms")
     return 0
 
 

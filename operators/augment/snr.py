@@ -43,23 +43,27 @@ class SnrParams:
     wavelengths_px: tuple[float, ...] = (15.0,)
     sigma_on_f: float = 0.41
     bone_margin_px: int = 3
+    le_downsample: int = 1
 
 
 def bone_weight(bone: NDArray[np.bool_], margin_px: int) -> NDArray[np.float32]:
     """The bone label grown by ``margin_px`` and softened over about half that, in [0, 1]."""
-    weight = bone.astype(np.float32)
-    if margin_px > 0:
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
-        grown = cv2.dilate(weight, kernel)
-        weight = np.asarray(cv2.GaussianBlur(grown, (0, 0), max(margin_px / 2.0, 0.5)), np.float32)
-    return np.clip(weight, 0.0, 1.0)
+    if margin_px <= 0:
+        return bone.astype(np.float32)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+    grown = cv2.dilate(bone.view(np.uint8), kernel).astype(np.float32)
+    return np.asarray(cv2.GaussianBlur(grown, (0, 0), max(margin_px / 2.0, 0.5)), np.float32)  # stays in [0, 1]
 
 
 def snr_gain(image: Image, bone: NDArray[np.bool_], params: SnrParams) -> NDArray[np.float32]:
-    le = local_energy(as_float(image), params.wavelengths_px, params.sigma_on_f)
-    wb = bone_weight(bone, params.bone_margin_px)
-    scale = np.float32(params.i_bg) + np.float32(params.i_b - params.i_bg) * wb
-    return np.float32(1.0) + le * (scale - np.float32(1.0))
+    """1 + LE * (i_b W_b + i_bg (1 - W_b) - 1), computed in place."""
+    le = local_energy(as_float(image), params.wavelengths_px, params.sigma_on_f, downsample=params.le_downsample)
+    gain = bone_weight(bone, params.bone_margin_px)
+    gain *= np.float32(params.i_b - params.i_bg)
+    gain += np.float32(params.i_bg - 1.0)
+    gain *= le
+    gain += np.float32(1.0)
+    return gain
 
 
 def modify_snr(image: Image, mask: Mask, params: SnrParams) -> tuple[Image, Mask]:
@@ -70,7 +74,8 @@ def modify_snr(image: Image, mask: Mask, params: SnrParams) -> tuple[Image, Mask
         raise AugmentError(f"snr: i_b={params.i_b}, i_bg={params.i_bg} must be >= 0")
     if params.i_b == 1.0 and params.i_bg == 1.0:
         return image.copy(), None if mask is None else mask.copy()
-    out = as_float(image) * snr_gain(image, bone, params)
+    out = snr_gain(image, bone, params)
+    out *= as_float(image)
     return like(out, image), None if mask is None else mask.copy()
 
 
@@ -87,17 +92,21 @@ class Snr(Transform):
     wavelength_px: float = 15.0
     sigma_on_f: float = 0.41
     bone_margin_px: int = 3
+    le_downsample: int = 1
+    """2 computes the local energy at half resolution: about 3x faster, LE correlation 0.98 (see monogenic)."""
 
     def validate(self) -> None:
         in_range(self.name, "i_b", self.i_b, 0.0, 10.0)
         in_range(self.name, "i_bg", self.i_bg, 0.0, 10.0)
-        if self.wavelength_px < 2.0 or not 0.0 < self.sigma_on_f < 1.0 or self.bone_margin_px < 0:
-            raise AugmentError(f"{self.name}: wavelength_px >= 2, 0 < sigma_on_f < 1, bone_margin_px >= 0 needed, "
-                               f"got {self.wavelength_px}, {self.sigma_on_f}, {self.bone_margin_px}")
+        if (self.wavelength_px < 2.0 * self.le_downsample or not 0.0 < self.sigma_on_f < 1.0
+                or self.bone_margin_px < 0 or self.le_downsample < 1):
+            raise AugmentError(f"{self.name}: wavelength_px >= 2 * le_downsample, 0 < sigma_on_f < 1, "
+                               f"bone_margin_px >= 0, le_downsample >= 1 needed, got {self.wavelength_px}, "
+                               f"{self.sigma_on_f}, {self.bone_margin_px}, {self.le_downsample}")
 
     def draw(self, rng: np.random.Generator) -> SnrParams:
         return SnrParams(uniform(rng, self.i_b), uniform(rng, self.i_bg), (self.wavelength_px,), self.sigma_on_f,
-                         self.bone_margin_px)
+                         self.bone_margin_px, self.le_downsample)
 
     def apply(self, image: Image, mask: Mask, params: SnrParams) -> tuple[Image, Mask]:
         return modify_snr(image, mask, params)

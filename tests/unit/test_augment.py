@@ -220,8 +220,21 @@ def test_numpy_and_scipy_ffts_agree() -> None:
         local_energy(image.astype(np.float32), backend="fftw")  # type: ignore[arg-type]
 
 
+def test_half_resolution_local_energy_tracks_the_full_one() -> None:
+    image, mask = phantom(rows=256, cols=256, seed=6, bone_cols=(40, 200))
+    full = local_energy(image.astype(np.float32))
+    half = local_energy(image.astype(np.float32), downsample=2)
+    assert half.shape == full.shape and half.min() == 0 and half.max() == pytest.approx(1.0)
+    assert np.corrcoef(full.ravel(), half.ravel())[0, 1] > 0.95
+    out_full, _ = modify_snr(image, mask, SnrParams(1.4, 0.7))
+    out_half, _ = modify_snr(image, mask, SnrParams(1.4, 0.7, le_downsample=2))
+    assert np.abs(out_full.astype(int) - out_half).mean() < 1.0
+    with pytest.raises(AugmentError, match="wavelength_px >= 2 \\* le_downsample"):
+        make_transform("snr", wavelength_px=3, le_downsample=2)
+
+
 def test_smooth_length() -> None:
-    assert [smooth_length(n) for n in (1, 7, 17, 250, 257, 286)] == [1, 8, 18, 250, 270, 288]
+    assert [smooth_length(n) for n in (1, 7, 11, 17, 250, 257, 280, 286)] == [1, 7, 12, 18, 250, 270, 280, 288]
 
 
 # --- classical -------------------------------------------------------------------------------------

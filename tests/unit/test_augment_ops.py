@@ -96,3 +96,4 @@ def test_rgb_frames_are_greyed_and_config_errors_are_clear() -> None:
         AugmentOperator.Config(transforms=[{"name": "deform"}])  # type: ignore[list-item]
     with pytest.raises(ValidationError, match="reverberation has no parameter 'intensity'"):
         AugmentOperator.Config(transforms=[{"name": "reverberation", "params": {"intensity": 1}}])  # type: ignore[list-item]
+
