@@ -39,6 +39,7 @@ from operators.augment.classical import (
     TranslationParams,
     VerticalFlip,
 )
+from operators.augment.dataset import AugmentedDataset
 from operators.augment.deformation import Deformation, DeformationParams, deform, effective_d_probe_px
 from operators.augment.monogenic import local_energy, monogenic
 from operators.augment.reverberation import Reverberation, ReverberationParams, reverberate
@@ -64,6 +65,7 @@ __all__ = [
     "REGISTRY",
     "AugmentError",
     "AugmentResult",
+    "AugmentedDataset",
     "Brightness",
     "BrightnessParams",
     "Compose",

@@ -341,3 +341,25 @@ def test_float_and_uint16_images_keep_their_dtype() -> None:
             t = make_transform(name)
             out, _ = t.apply(img, mask, t.draw(np.random.default_rng(1)))
             assert out.dtype == dtype and out.shape == img.shape and np.isfinite(out.astype(float)).all()
+
+
+def test_augmented_dataset_is_independent_of_loading_order() -> None:
+    import torch
+
+    from operators.augment.dataset import AugmentedDataset
+
+    torch.set_num_threads(1)
+    base = [(*phantom(seed=s), s) for s in range(4)]
+    pipe = Compose.from_names(("deformation", "snr", "hflip"), "skip", {"deformation": {"p": 1.0}})
+    ds = AugmentedDataset(base, pipe, seed=3)
+    forward = [ds[i][0].tobytes() for i in range(4)]
+    backward = [ds[i][0].tobytes() for i in reversed(range(4))][::-1]
+    assert forward == backward and ds[2][2] == 2 and len(ds) == 4
+    ds.set_epoch(1)
+    assert [ds[i][0].tobytes() for i in range(4)] != forward  # new draws each epoch
+    tensors = AugmentedDataset(base, pipe, seed=3, to_tensor=True)
+    img, msk, label = tensors[0]
+    assert tuple(img.shape) == (1, 160, 120) and img.dtype == torch.float32 and float(img.max()) <= 1.0
+    assert set(torch.unique(msk).tolist()) <= {0.0, 1.0} and label == 0
+    assert np.array_equal(np.rint(img[0].numpy() * 255).astype(np.uint8), np.frombuffer(forward[0], np.uint8)
+                          .reshape(160, 120))
