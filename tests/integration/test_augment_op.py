@@ -1,6 +1,9 @@
-"""The augmentation operator downstream of the rig's US emulator (renders frames: seconds)."""
+"""The augmentation operator downstream of the rig's US emulator, and in a live flow on a real PLUS
+stream (renders frames, starts processes: seconds)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ from simrig.ops.us_emulator import UsEmulator
 from simrig.ultrasound import probe_pose
 from sonoflow.harness import run_operator
 from sonoflow.messages import Vector3, Wrench, WrenchStamped, array_from_image, header, stamp_ns_of
+from tests.conftest import REPO, payloads_by_key, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -42,3 +46,38 @@ def test_downstream_of_the_rig_emulator() -> None:
         d = round(min(10.0, 0.8 * float(np.argmax(src_bone, axis=0)[src_bone.any(axis=0)].min())))
         assert np.array_equal(array_from_image(got) > 0, np.roll(src_bone, -d, axis=0))
         assert not np.array_equal(array_from_image(img), array_from_image(src))
+
+
+def test_a_live_flow_augments_a_real_plus_stream_identically_twice(tmp_path: Path) -> None:
+    """PLUS player -> augment in real processes: every frame out, and the same bytes for the same seed."""
+    real = REPO.parent / "shared" / "data" / "real_us"
+    if not real.exists():
+        pytest.skip("shared real data not present")
+    flow = tmp_path / "plus-augment.yaml"
+    flow.write_text(f"""flow: plus-augment
+namespace: plusaug
+seed: 4
+operators:
+  - id: plus
+    use: operators.plus.player:PlusSequencePlayer
+    config:
+      sequence: {real / "SpinePhantomFreehand.igs.mha"}
+      config: {real / "PlusDeviceSet_SpinePhantomFreehandReconstructionOnly.xml"}
+      bin_px: 4
+  - id: augment
+    use: operators.augment.ops:AugmentOperator
+    config:
+      with_mask: false
+      transforms: [{{name: snr}}, {{name: rotation}}, {{name: brightness}}]
+    inputs: {{image: plus/image}}
+""")
+    runs = []
+    for i in range(2):
+        rec = tmp_path / f"r{i}.mcap"
+        result = run_cli("run", str(flow), "--record", str(rec), timeout=180)
+        assert result.returncode == 0, result.stderr[-2000:]
+        runs.append(payloads_by_key(rec))
+    frames, augmented = runs[0]["plusaug/plus/image"], runs[0]["plusaug/augment/image"]
+    assert len(augmented) == len(frames) == 21
+    assert augmented != frames
+    assert runs[1]["plusaug/augment/image"] == augmented
