@@ -410,6 +410,8 @@ class LevelFusion(Operator):
         method: Literal["cpd", "tcn"] = "cpd"
         signals: Literal["image", "force", "fusion"] = "fusion"
         weights: str | None = Field(None, description="MS-TCN weights (with their JSON beside); method tcn")
+        torch_threads: int = Field(1, ge=1, description="method tcn: torch's threads in this operator's process (on "
+                                                         "2 shared cores, 2 threads ran 20-40x slower than 1)")
         threshold: float = Field(THRESHOLD, gt=0, description="CPD amplitude threshold")
         min_distance: int = Field(MIN_DISTANCE_SAMPLES, ge=1, description="CPD minimum peak distance (samples)")
         edge_samples: int | None = Field(None, ge=0, description="CPD: peaks this close to an end are not counted "
@@ -441,8 +443,11 @@ class LevelFusion(Operator):
         self.channels = {name: _Channel() for name in SIGNAL_CHANNELS["fusion"]}
         self.model = None
         if cfg.method == "tcn":
+            import torch
+
             from operators.levels.tcn import load_tcn
 
+            torch.set_num_threads(cfg.torch_threads)
             self.model, meta = load_tcn(cfg.weights)
             if meta.get("signals") != cfg.signals:
                 raise ValueError(f"{cfg.weights}: the network reads {meta.get('signals')!r} signals, the config "

@@ -4,7 +4,8 @@
 # Per counted level (caudal to cranial): levels[j], its vertebra's position along the spine
 # position_m[j] (Kalman-filtered live, with position_std_m[j]; NaN std when not tracked), where it
 # is counted (start_m[j], end_m[j]), and the vertebra's point in the patient frame (probe tip above it).
-# current_level: the level counted at the probe (probe_position_m); empty before any.
+# current_level: the class at the probe (probe_position_m, the newest grid point): a level or a gap
+# such as "L4-L5" (the CPD counts levels only); empty before any.
 std_msgs/Header header
 bool final
 string method
