@@ -86,15 +86,17 @@ def status_msg(stamp_ns: int, severity: str, code: str, detail: str) -> Any:
 
 
 class _Reporter:
-    """Publishes the first problem of each kind on ``status`` and logs it; counts the rest."""
+    """Publishes the first problem of each kind (severity and code) on ``status`` and logs it;
+    counts the rest, and says how many there were when the sweep ends."""
 
     def __init__(self, ctx: Context, name: str) -> None:
         self.ctx, self.name = ctx, name
         self.counts: dict[str, int] = {}
 
     def __call__(self, stamp_ns: int, severity: str, code: str, detail: str) -> list[tuple[str, Any]]:
-        self.counts[code] = self.counts.get(code, 0) + 1
-        if self.counts[code] > 1:
+        key = code if severity == "warning" else f"{code} ({severity})"
+        self.counts[key] = self.counts.get(key, 0) + 1
+        if self.counts[key] > 1:
             return []
         log = self.ctx.log.error if severity == "error" else self.ctx.log.warning
         log("%s: %s at %d ns: %s (further ones counted)", self.name, code, stamp_ns, detail)
@@ -193,6 +195,10 @@ class _SignalProcessor(Operator):
             return
         yield from self._check_rate(stamp_ns)
         self.pending.append((stamp_ns, reading))
+        if len(self.track) == 0 and len(self.pending) == round(2 * self._rate_hz):
+            yield from self.report(stamp_ns, "warning", "no_pose",
+                                   f"{len(self.pending)} {self.value_port} samples (2 s) and no probe pose yet: they "
+                                   "wait for one to place them along the spine")
         if self.track.covers(stamp_ns):
             yield from self._flush(ctx, until_ns=self.track.latest_ns or stamp_ns)
 

@@ -115,6 +115,17 @@ def test_wrench_waits_for_its_pose_and_a_nan_is_reported_without_touching_the_fi
     assert status.code == "nan_input" and "non-finite" in status.detail
 
 
+def test_samples_without_any_pose_are_reported_live_and_at_the_end(
+        spine: tuple[dict[str, Any], SyntheticSweep]) -> None:
+    _, sweep = spine
+    wrenches = [(p, m) for p, m in force_inputs(sweep) if p == "wrench"][:300]
+    out = run_operator(ForceProcessor, wrenches)
+    assert not on("spatial", out) and not on("final", out)
+    assert [(m.severity, m.code) for m in on("status", out)] == [
+        ("warning", "no_pose"), ("error", "no_pose"), ("error", "too_short")]
+    assert "no probe pose yet" in on("status", out)[0].detail
+
+
 def test_probability_frames_are_placed_between_poses(spine: tuple[dict[str, Any], SyntheticSweep]) -> None:
     _, sweep = spine
     out = run_operator(ProbabilityProcessor, probability_inputs(sweep))
