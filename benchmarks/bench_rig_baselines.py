@@ -6,7 +6,9 @@ issue 9) the rule below classified 98 % of frames and the band-pass found 5/5 le
 
 (a) **Shadow-box rule**: the fraction of black pixels (B-mode <= ``BLACK_LEVEL``) in a 3 mm wide,
     7 mm deep box under the spinous tip, at a fixed threshold, classifies each frame as vertebra or
-    gap.  The threshold is the best one on the robot-sweep frames of separate training subjects,
+    gap.  The box is put where the ground truth says the tip is (an oracle, as the issue measured it);
+    (a') puts it at the image centre and at one depth learnt with the threshold, as a user could.
+    The threshold is the best one on the robot-sweep frames of separate training subjects,
     then applied to the frames of the held-out subjects' sweeps (13 frames/s, the seed's rate).  Labels from
     ``Patient.vertebra_at``.
 (b) **Band-pass force peaks**: the tangential force Fy of a robot sweep (sacrum -> L1, the seed's
@@ -44,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from simrig.ft_sensor import ForceSensorSpec
 from simrig.patient import Patient
 from simrig.robot import RigConfig, RobotSim
-from simrig.sweep import SweepConfig, default_force_n, sweep_command, sweep_duration_ns
+from simrig.sweep import SweepConfig, sweep_command, sweep_duration_ns
 from simrig.tissue_contact import GriddedTissue
 from simrig.tissue_models import TissueRealism
 
@@ -57,6 +59,7 @@ BLACK_LEVEL = 8  # of 255: "black" in the display
 BOX_WIDTH_M = 0.003
 BOX_DEPTH_M = 0.007
 BOX_GAP_M = 0.001  # the box starts this far below the (indented) tip
+BLIND_DEPTHS_M = tuple(0.001 * d for d in range(4, 41))  # the blind box's candidate top depths
 FORCE_HZ = 100  # the flow's wrench rate
 FRAME_HZ = 13  # the seed's frame rate (Dataset I-II, L8-3 at 13 Hz)
 BAND_HZ = (0.2, 1.2)
@@ -148,8 +151,8 @@ def grid_of(seed: int, patient: Patient) -> GriddedTissue:
 
 def run_sweep(seed: int, patient: Patient, kind: str, frames: bool) -> Sweep:
     surface = grid_of(seed, patient)
-    force_n = default_force_n(patient.params.bmi)
-    cfg = SweepConfig(speed_mps=SPEED_MPS, length_m=sweep_length_m(patient), force_n=force_n)
+    cfg = SweepConfig.for_patient(patient, SPEED_MPS)  # the flow's: start within 15 mm of S1, past L1
+    force_n = cfg.force_n
     rows: list[tuple[float, float, float, float]] = []
     shots: list[tuple[FloatArray, float]] = []
     start_move_s = cfg.force_ramp_s + cfg.settle_s
@@ -198,8 +201,25 @@ def force_peaks_m(sweep: Sweep) -> FloatArray:
     return np.asarray(sweep.y_m[peaks], dtype=np.float64)
 
 
-def level_scores(patient: Patient, peaks_m: FloatArray) -> tuple[int, int, int]:
-    """(found within tolerance, right by the seed's IoU > 0.5 rule, false peaks)."""
+def _right_by_iou(candidates: list[float], bounds: list[float], top: float) -> int:
+    """Levels L5..L1 whose segment overlaps the predicted one by IoU > 0.5 (the k-th candidate
+    peak being the k-th level, segments between the midpoints of consecutive peaks)."""
+    right = 0
+    for k in range(len(LEVELS)):
+        if k >= len(candidates):
+            break
+        lo = 0.5 * (candidates[k - 1] + candidates[k]) if k > 0 else candidates[k] - 0.5 * (bounds[1] - bounds[0])
+        hi = 0.5 * (candidates[k] + candidates[k + 1]) if k + 1 < len(candidates) else top
+        t_lo, t_hi = bounds[k], bounds[k + 1]
+        inter = max(0.0, min(hi, t_hi) - max(lo, t_lo))
+        union = max(hi, t_hi) - min(lo, t_lo)
+        right += union > 0 and inter / union > 0.5
+    return right
+
+
+def level_scores(patient: Patient, peaks_m: FloatArray) -> tuple[int, int, int, int]:
+    """(found within tolerance, right by the seed's IoU > 0.5 rule told where the sacrum ends,
+    right by the seed's rule as a run has it, false peaks)."""
     truth = patient.ground_truth()
     tips = [truth["spinous_y_m"][name] for name in LEVELS]
     unused = list(peaks_m)
@@ -215,19 +235,10 @@ def level_scores(patient: Patient, peaks_m: FloatArray) -> tuple[int, int, int]:
     bounds = [gaps["L5-S1"], gaps["L4-L5"], gaps["L3-L4"], gaps["L2-L3"], gaps["L1-L2"]]
     top = tips[-1] + 0.5 * (tips[-1] - tips[-2])  # above L1: half a spacing
     bounds.append(top)
-    # predicted: the first detected peak above the sacrum (past the L5-S1 gap's caudal half) is L5
-    candidates = sorted(p for p in peaks_m if p > 0.5 * (truth["spinous_y_m"]["S1"] + gaps["L5-S1"]))
-    right = 0
-    for k in range(len(LEVELS)):
-        if k >= len(candidates):
-            break
-        lo = 0.5 * (candidates[k - 1] + candidates[k]) if k > 0 else candidates[k] - 0.5 * (bounds[1] - bounds[0])
-        hi = 0.5 * (candidates[k] + candidates[k + 1]) if k + 1 < len(candidates) else top
-        t_lo, t_hi = bounds[k], bounds[k + 1]
-        inter = max(0.0, min(hi, t_hi) - max(lo, t_lo))
-        union = max(hi, t_hi) - min(lo, t_lo)
-        right += union > 0 and inter / union > 0.5
-    return found, right, len(unused)
+    # told: the first detected peak above the sacrum (past the L5-S1 gap's caudal half) is L5
+    told = sorted(p for p in peaks_m if p > 0.5 * (truth["spinous_y_m"]["S1"] + gaps["L5-S1"]))
+    # as run: the sweep starts on S1 (within 15 mm) and every peak advances one level (seed ch. 6.3.2)
+    return found, _right_by_iou(told, bounds, top), _right_by_iou(sorted(peaks_m), bounds, top), len(unused)
 
 
 # --------------------------------------------------------------------------- (a) shadow box
@@ -251,7 +262,23 @@ def shadow_fraction(frame: Any, patient: Patient, pose: FloatArray, probe: Any) 
     return float(np.mean(box <= BLACK_LEVEL)) if box.size else 0.0
 
 
-def frames_of(patient: Patient, poses: list[tuple[FloatArray, float]]) -> tuple[FloatArray, NDArray[np.bool_]]:
+def blind_fractions(frame: Any) -> FloatArray:
+    """Black fraction in the same box at the image's centre column, for each top depth of
+    ``BLIND_DEPTHS_M``: the rule without being told where the tip is (a user's trivial method)."""
+    dz, dx = frame.pixel_spacing_m
+    n_rows, n_cols = frame.bmode.shape
+    centre, half = n_cols // 2, max(1, round(0.5 * BOX_WIDTH_M / dx))
+    strip = frame.bmode[:, max(centre - half, 0):min(centre + half + 1, n_cols)] <= BLACK_LEVEL
+    out = []
+    for top in BLIND_DEPTHS_M:
+        r0, r1 = round(top / dz), round((top + BOX_DEPTH_M) / dz)
+        box = strip[max(r0, 0):min(r1, n_rows)]
+        out.append(float(np.mean(box)) if box.size else 0.0)
+    return np.array(out)
+
+
+def frames_of(patient: Patient,
+              poses: list[tuple[FloatArray, float]]) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """The frames as the flow's emulator renders them (``UsEmulator`` defaults): this subject's
     session settings (gain, TGC, dynamic range, gel) and receiver noise, both seeded from it."""
     from simrig.ultrasound import ProbeGeometry, draw_session_settings, render_frame
@@ -259,12 +286,13 @@ def frames_of(patient: Patient, poses: list[tuple[FloatArray, float]]) -> tuple[
     session_rng = np.random.default_rng(np.random.SeedSequence([patient.seed % 2**63, 0, 0x5E55]))
     probe = draw_session_settings(ProbeGeometry.linear(), session_rng)  # as UsEmulator.setup draws it
     noise_rng = np.random.default_rng(np.random.SeedSequence([patient.seed % 2**63, 0x4015E]))
-    fractions, labels = [], []
+    fractions, blind, labels = [], [], []
     for pose, force_n in poses:
         frame = render_frame(patient, pose, probe, force_n=max(force_n, 0.0), noise_rng=noise_rng)
         fractions.append(shadow_fraction(frame, patient, pose, probe))
+        blind.append(blind_fractions(frame))
         labels.append(patient.vertebra_at(float(pose[0, 3]), float(pose[1, 3]))[0])
-    return np.array(fractions), np.array(labels, dtype=bool)
+    return np.array(fractions), np.array(blind).reshape(-1, len(BLIND_DEPTHS_M)), np.array(labels, dtype=bool)
 
 
 def best_threshold(fractions: FloatArray, labels: NDArray[np.bool_]) -> tuple[float, float]:
@@ -352,10 +380,12 @@ class Result:
     force_n: float
     found: int
     right: int
+    right_run: int
     false: int
     slips: int
     us_per_step: float
     fractions: FloatArray  # baseline (a), per frame (empty without frames)
+    blind: FloatArray  # baseline (a'), per frame and top depth
     labels: NDArray[np.bool_]
 
 
@@ -364,10 +394,11 @@ def evaluate(task: tuple[str, int, bool]) -> Result:
     kind, seed, frames = task
     patient = Patient.from_seed(seed)
     sweep = run_sweep(seed, patient, kind, frames)
-    found, right, false = level_scores(patient, force_peaks_m(sweep))
-    fr, lab = frames_of(patient, sweep.frames) if frames else (np.zeros(0), np.zeros(0, dtype=bool))
-    return Result(kind, seed, sweep.bmi, sweep.force_n, found, right, false, sweep.slips,
-                  sweep.wall_s / sweep.steps * 1e6, fr, lab)
+    found, right, right_run, false = level_scores(patient, force_peaks_m(sweep))
+    empty = (np.zeros(0), np.zeros((0, len(BLIND_DEPTHS_M))), np.zeros(0, dtype=bool))
+    fr, blind, lab = frames_of(patient, sweep.frames) if frames else empty
+    return Result(kind, seed, sweep.bmi, sweep.force_n, found, right, right_run, false, sweep.slips,
+                  sweep.wall_s / sweep.steps * 1e6, fr, blind, lab)
 
 
 def main() -> None:
@@ -404,17 +435,23 @@ def main() -> None:
     print(f"{len(tasks)} sweeps in {time.perf_counter() - start:.0f} s")
     training = results[: len(TRAINING_SEEDS)] if do_frames else []
     held_out = results[len(training):]
-    threshold = None
+    threshold, blind_depth, blind_threshold = None, 0, 0.0
     if training:
         fractions = np.concatenate([r.fractions for r in training])
         labels = np.concatenate([r.labels for r in training])
         threshold, train_acc = best_threshold(fractions, labels)
         print(f"(a) threshold {threshold:.3f} (black <= {BLACK_LEVEL}/255) from {labels.size} frames of the "
               f"training subjects' sweeps, training accuracy {train_acc:.3f}")
+        blind = np.concatenate([r.blind for r in training])
+        fits = [best_threshold(blind[:, j], labels) for j in range(len(BLIND_DEPTHS_M))]
+        blind_depth = int(np.argmax([acc for _, acc in fits]))
+        blind_threshold = fits[blind_depth][0]
+        print(f"(a') blind box: top depth {BLIND_DEPTHS_M[blind_depth] * 1e3:.0f} mm, threshold {blind_threshold:.3f}, "
+              f"training accuracy {fits[blind_depth][1]:.3f}")
 
-    print(f"\n{'rig':22s} {'seed':>5s} {'BMI':>5s} {'N':>4s} {'found':>6s} {'right':>6s} {'false':>6s} "
+    print(f"\n{'rig':22s} {'seed':>5s} {'BMI':>5s} {'N':>4s} {'found':>6s} {'right':>6s} {'as run':>6s} {'false':>6s} "
           f"{'slips':>6s} {'frames':>7s} {'acc':>6s} {'us/step':>8s}")
-    frame_hits, frame_total, subject_accs = 0, 0, []
+    frame_hits, frame_total, subject_accs, blind_hits = 0, 0, [], 0
     for r in held_out:
         acc_text, n_text = "", ""
         if r.labels.size and threshold is not None:
@@ -422,18 +459,23 @@ def main() -> None:
             frame_hits += hits
             frame_total += r.labels.size
             subject_accs.append(hits / r.labels.size)
+            blind_hits += int(np.sum((r.blind[:, blind_depth] > blind_threshold) == r.labels))
             acc_text, n_text = f"{hits / r.labels.size:6.3f}", f"{r.labels.size:7d}"
-        print(f"{r.kind:22s} {r.seed:5d} {r.bmi:5.1f} {r.force_n:4.0f} {r.found:4d}/5 {r.right:4d}/5 {r.false:6d} "
+        print(f"{r.kind:22s} {r.seed:5d} {r.bmi:5.1f} {r.force_n:4.0f} {r.found:4d}/5 {r.right:4d}/5 "
+              f"{r.right_run:4d}/5 {r.false:6d} "
               f"{r.slips:6d} {n_text:>7s} {acc_text:>6s} {r.us_per_step:8.0f}")
     print("\nsummary (fraction of the 5 levels L5..L1 over all held-out subjects; goal: at most 0.8 found)")
     for kind in kinds:
-        arr = np.array([(r.found, r.right, r.false) for r in held_out if r.kind == kind], dtype=float)
+        arr = np.array([(r.found, r.right, r.false, r.right_run) for r in held_out if r.kind == kind], dtype=float)
         if arr.size:
-            print(f"  (b) {kind:22s} found {arr[:, 0].sum() / (5 * len(arr)):.2f}, right (IoU > 0.5) "
-                  f"{arr[:, 1].sum() / (5 * len(arr)):.2f}, false peaks per sweep {arr[:, 2].mean():.1f}")
+            print(f"  (b) {kind:22s} found {arr[:, 0].sum() / (5 * len(arr)):.2f}, right (IoU > 0.5) told where "
+                  f"the sacrum ends {arr[:, 1].sum() / (5 * len(arr)):.2f}, as run from the start "
+                  f"{arr[:, 3].sum() / (5 * len(arr)):.2f}, false peaks per sweep {arr[:, 2].mean():.1f}")
     if frame_total:
         print(f"  (a) shadow-box rule on {frame_total} sweep frames: accuracy {frame_hits / frame_total:.3f} "
               f"(per subject {min(subject_accs):.3f}..{max(subject_accs):.3f}; goal: at most 0.85)")
+        print(f"  (a') the same box at the image centre and one depth for all (no ground truth): accuracy "
+              f"{blind_hits / frame_total:.3f}")
     if args.figure is not None:
         write_figure(args.figure, args.rig, args.jobs)
 

@@ -101,6 +101,27 @@ def _arc_sag_m(y_m: FloatArray, chord_m: float, bend_deg: float) -> FloatArray:
     return np.where(outside > 0.0, -0.5 * math.tan(half_angle) * outside, sag)
 
 
+PROMINENCE_LIMITS_M = (-0.004, 0.007)
+
+
+def spinous_prominence_offsets_m(spine: Spine) -> tuple[float, ...]:
+    """How much deeper each tip lies than a tip of the subject's mean lumbar spinous length.
+
+    The vertebral bodies follow the smooth lordotic curve and each tip stands its own spinous
+    length (tip to canal) behind its body, while the skin stays smooth over them: a short process
+    ends deeper under more soft tissue and lifts the skin less.  L5's is the shortest (24 mm
+    against 27-28 mm for L1-L4, Panjabi et al. 1992), which is why the seed found L5 "less
+    prominent" and often missing from the force signal (ch. 6.3.2); the per-vertebra spread of
+    the length (CV 0.09) makes any level of a subject weaker or stronger.  S1 (the sacral crest,
+    not a spinous process) keeps 0.  Clipped to ``PROMINENCE_LIMITS_M``.
+    """
+    lumbar = [k for k, level in enumerate(LEVELS) if level in ("L1", "L2", "L3", "L4", "L5")]
+    lengths_m = [1e-3 * spine.shapes[k].spinous_length_mm * spine.scales[k] for k in range(len(LEVELS))]
+    mean_m = float(np.mean([lengths_m[k] for k in lumbar]))
+    lo, hi = PROMINENCE_LIMITS_M
+    return tuple(0.0 if k == 0 else float(np.clip(mean_m - lengths_m[k], lo, hi)) for k in range(len(LEVELS)))
+
+
 @dataclass(frozen=True)
 class Vertebra:
     """One level: where its spinous process tip is and how it sits.
@@ -152,9 +173,10 @@ class Patient:
         self._ygrid = np.arange(_TABLE_Y0_M, _TABLE_Y1_M + _TABLE_STEP_M / 2, _TABLE_STEP_M)
         spine_sag = _arc_sag_m(self._ygrid, chord, params.lordosis_deg)
         s_mm = [1e-3 * s for s in spine.scales]  # metres per reference millimetre, per level
+        self.prominence_offsets_m = spinous_prominence_offsets_m(spine)
         bumps = np.zeros_like(self._ygrid)
         for k, y_v in enumerate(y_tips):
-            amp = self.bump_height_m * (0.5 if k == 0 else 1.0)
+            amp = bump_height_m(self.fat_thickness_m + self.prominence_offsets_m[k]) * (0.5 if k == 0 else 1.0)
             bumps += amp * np.exp(-0.5 * ((self._ygrid - y_v) / (_BUMP_SIGMA_Y_M * spine.scales[k])) ** 2)
         self._skin_base = -_SKIN_FOLLOWS_SPINE * spine_sag
         self._bump = bumps
@@ -169,7 +191,7 @@ class Patient:
         places: list[Placement] = []
         for k, level in enumerate(LEVELS):
             y_v, x_v = float(y_tips[k]), spine.tip_x_m[k]
-            depth = max(d0 + spine.depth_noise_m[k], min_depth)
+            depth = max(d0 + spine.depth_noise_m[k] + self.prominence_offsets_m[k], min_depth)
             tip_z = float(self.skin_z_m(np.array([x_v]), np.array([y_v]))[0]) - depth
             tilt = math.atan(float(np.interp(y_v if k else -0.025, self._ygrid, slope)))
             upright = rot_z(spine.yaw_deg[k]) @ rot_y(spine.roll_deg[k])

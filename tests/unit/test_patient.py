@@ -193,3 +193,21 @@ def test_tissue_table_is_physical() -> None:
     r = ((z["bone"] - z["muscle"]) / (z["bone"] + z["muscle"])) ** 2
     assert 0.3 < r < 0.5
     assert math.isclose(by_name["bone"].attenuation_db_cm_mhz, 20.0)
+
+
+def test_a_short_spinous_process_lies_deeper_and_lifts_the_skin_less() -> None:
+    """Bodies on the lordotic curve, tips a spinous length behind them: L5's short process sits
+    deeper than the lumbar mean over a cohort, and each level's depth follows its own length."""
+    from simrig.patient import spinous_prominence_offsets_m
+
+    l5, l3 = [], []
+    for seed in range(40):
+        p = Patient.from_seed(seed)
+        offsets = spinous_prominence_offsets_m(p.spine)
+        assert offsets[0] == 0.0  # the sacral crest keeps the nominal depth
+        l5.append(offsets[1])
+        l3.append(offsets[3])
+        lengths = [p.spine.shapes[k].spinous_length_mm for k in range(1, 6)]
+        longest, shortest = 1 + int(np.argmax(lengths)), 1 + int(np.argmin(lengths))
+        assert offsets[shortest] > offsets[longest]
+    assert np.mean(l5) > 0.0015 > np.mean(l3)
