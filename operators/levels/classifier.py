@@ -1,0 +1,277 @@
+"""Per-frame probability that a spinous process is under the probe (seed ch. 6.2.6).
+
+The seed compared ResNet18, DenseNet121 and VGG11-BN (Table 6.2); the definitions are torchvision's
+(``weights=None``, two classes; ImageNet weights cannot be downloaded here, a local state_dict can
+be given as the starting point).  The grey frame is replicated to three channels and normalised
+with the ImageNet mean and standard deviation, rather than adapting the first convolution: the
+networks stay exactly torchvision's, so an ImageNet state_dict loads unchanged, and the extra cost
+is the first layer's two more input planes (about 2 % of ResNet18's work).  The vertebra
+probability is the softmax of the second logit (class 1 = vertebra, as the seed's labels).
+
+Frames are resized to the model's input size with :func:`operators.levels.dataset.resize_frame`, the
+same function that made the training set.  The weights file (a state_dict ``.pt``) has a JSON beside
+it (``WEIGHTS.json``) naming the architecture, input size and training run; the operator refuses to
+start on a missing file, a missing or mismatched JSON, or a state_dict of another architecture.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from sonoflow.errors import MessageError
+from sonoflow.messages import Image, Sample, array_from_image, header, message_class, stamp_ns_of
+from sonoflow.operator import Context, Operator, Yields
+
+ARCHS: tuple[str, ...] = ("resnet18", "densenet121", "vgg11_bn")
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "resnet18-128.pt"
+OperatorStatus: Any = message_class("sonoflow_msgs/msg/OperatorStatus")
+
+
+class ClassifierError(ValueError):
+    """A weights file, its metadata or an input frame the classifier cannot use; says which and why."""
+
+
+def _torch() -> Any:
+    import torch
+
+    return torch
+
+
+def build_network(arch: str) -> Any:
+    """torchvision's ``arch`` with a 2-class head and random weights."""
+    from operators.torchvision_compat import import_torchvision
+
+    if arch not in ARCHS:
+        raise ClassifierError(f"unknown architecture {arch!r}; one of {', '.join(ARCHS)}")
+    tv = import_torchvision()
+    return getattr(tv.models, arch)(weights=None, num_classes=2)
+
+
+def _grey_to_imagenet(x: Any) -> Any:
+    """(N, H, W) uint8 -> (N, 3, H, W) float, the grey plane replicated and ImageNet-normalised."""
+    torch = _torch()
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
+    grey = x.to(torch.float32).unsqueeze(1) / 255.0
+    return (grey.expand(-1, 3, -1, -1) - mean) / std
+
+
+def build_model(arch: str, *, init_weights: Path | str | None = None) -> Any:
+    """The classifier network; ``init_weights``: a local (ImageNet) state_dict for every layer but the
+    head, which keeps its random 2-class init."""
+    net = build_network(arch)
+    if init_weights is not None:
+        torch = _torch()
+        path = Path(init_weights)
+        if not path.is_file():
+            raise ClassifierError(f"{path}: no such initial weights file")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        own = net.state_dict()
+        usable = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+        missing = [k for k in own if k not in usable and not _is_head(arch, k)]
+        if missing:
+            raise ClassifierError(f"{path}: not a {arch} state_dict ({len(missing)} layers missing or of another "
+                                  f"shape, first {missing[0]!r})")
+        net.load_state_dict(usable, strict=False)
+    return net
+
+
+def _is_head(arch: str, key: str) -> bool:
+    return key.startswith({"resnet18": "fc.", "densenet121": "classifier.", "vgg11_bn": "classifier.6."}[arch])
+
+
+def to_input(frames: NDArray[np.uint8] | Sequence[NDArray[np.uint8]], size: int) -> NDArray[np.uint8]:
+    """Frames of any size as an (N, size, size) uint8 batch (resized as the training set was)."""
+    from operators.levels.dataset import resize_frame
+
+    if isinstance(frames, np.ndarray) and frames.ndim == 3 and frames.shape[1:] == (size, size):
+        return np.ascontiguousarray(frames, dtype=np.uint8)
+    return np.stack([resize_frame(np.asarray(f), size) for f in frames]) if len(frames) else \
+        np.zeros((0, size, size), np.uint8)
+
+
+def predict(model: Any, frames: NDArray[np.uint8] | Sequence[NDArray[np.uint8]], *, size: int,
+            batch_size: int = 64, channels_last: bool = False) -> NDArray[np.float64]:
+    """P(vertebra) per frame: the softmax of the vertebra logit, in eval mode, without gradients."""
+    torch = _torch()
+    batch = to_input(frames, size)
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for start in range(0, len(batch), batch_size):
+            x = _grey_to_imagenet(torch.from_numpy(batch[start:start + batch_size]))
+            if channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            logits = model(x)
+            out.append(torch.softmax(logits.float(), dim=1)[:, 1].double().numpy())
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+# --------------------------------------------------------------------------- weights files
+
+
+def metadata_path(weights: Path | str) -> Path:
+    return Path(weights).with_suffix(".json")
+
+
+def file_sha256(path: Path | str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+STORES = ("float32", "float16", "int8")
+
+
+def _stored(key: str, tensor: Any, store: str) -> dict[str, Any]:
+    """One state_dict entry as stored: float16, or int8 with a float32 scale per output channel
+    (dim 0; weights of 2-D and higher; biases and BatchNorm statistics stay float32)."""
+    torch = _torch()
+    if not tensor.is_floating_point() or store == "float32":
+        return {key: tensor.clone()}
+    if store == "float16":
+        return {key: tensor.half().clone()}
+    if tensor.dim() < 2:
+        return {key: tensor.clone()}
+    flat = tensor.reshape(tensor.shape[0], -1)
+    scale = flat.abs().amax(dim=1).clamp_min(1e-12) / 127.0
+    q = torch.round(flat / scale[:, None]).clamp(-127, 127).to(torch.int8).reshape(tensor.shape)
+    return {key + "::int8": q, key + "::scale": scale.float()}
+
+
+def _restored(state: dict[str, Any]) -> dict[str, Any]:
+    """The float32 state_dict of a stored one (int8 entries dequantised)."""
+    out = {}
+    for key, value in state.items():
+        if key.endswith("::scale"):
+            continue
+        if key.endswith("::int8"):
+            base = key[: -len("::int8")]
+            scale = state[base + "::scale"]
+            out[base] = (value.float().reshape(value.shape[0], -1) * scale[:, None]).reshape(value.shape)
+        else:
+            out[key] = value.float() if value.is_floating_point() else value
+    return out
+
+
+def save_weights(model: Any, path: Path | str, metadata: dict[str, Any], *, store: str = "float32") -> dict[str, Any]:
+    """Write the state_dict and ``WEIGHTS.json`` beside it.  ``store``: float32; float16 (half the
+    size); int8 with a scale per output channel (a quarter: ResNet18's 11.2 M parameters in 11 MB,
+    under the 20 MB the shipped weights may take; dequantised to float32 at load)."""
+    torch = _torch()
+    if store not in STORES:
+        raise ClassifierError(f"unknown weights storage {store!r}; one of {', '.join(STORES)}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state: dict[str, Any] = {}
+    for k, v in model.state_dict().items():
+        state.update(_stored(k, v, store))
+    torch.save(state, path)
+    meta = {**metadata, "weights_file": path.name, "weights_sha256": file_sha256(path), "dtype": store,
+            "bytes": path.stat().st_size}
+    metadata_path(path).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    return meta
+
+
+def load_classifier(path: Path | str) -> tuple[Any, dict[str, Any]]:
+    """The model and its metadata from ``WEIGHTS.pt`` + ``WEIGHTS.json``, checked against each other."""
+    torch = _torch()
+    path = Path(path)
+    meta_file = metadata_path(path)
+    if not path.is_file():
+        raise ClassifierError(f"weights file {path} does not exist (train one with `sonoflow train classifier "
+                              f"--data DIR --out {path}`)")
+    if not meta_file.is_file():
+        raise ClassifierError(f"weights {path} have no metadata {meta_file} (architecture, input size)")
+    try:
+        meta = json.loads(meta_file.read_text())
+    except json.JSONDecodeError as exc:
+        raise ClassifierError(f"{meta_file}: not JSON: {exc}") from exc
+    for key in ("arch", "input_size"):
+        if key not in meta:
+            raise ClassifierError(f"{meta_file}: no {key!r}")
+    digest = meta.get("weights_sha256")
+    if digest is not None and digest != file_sha256(path):
+        raise ClassifierError(f"{path}: sha256 differs from {meta_file} (the weights were replaced after training)")
+    model = build_network(str(meta["arch"]))
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a corrupt file: report them as one
+        raise ClassifierError(f"{path}: not a torch state_dict: {exc}") from exc
+    try:
+        model.load_state_dict(_restored(state))
+    except (RuntimeError, AttributeError, KeyError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ClassifierError(f"{path}: does not fit {meta['arch']}: {first}") from exc
+    model.eval()
+    return model, meta
+
+
+# --------------------------------------------------------------------------- operator
+
+
+class VertebraClassifier(Operator):
+    """``image`` (sensor_msgs/Image, mono8 B-mode) in, ``probability`` of a vertebra under the probe out,
+    stamped with the frame's stamp.  A frame of another encoding or size is skipped, said on
+    ``status`` (and the log) with what was expected: publishing a guess would feed the fusion noise."""
+
+    class Config(BaseModel):
+        model_config = ConfigDict(frozen=True, extra="forbid")
+        weights: str = Field(str(DEFAULT_WEIGHTS), description="state_dict .pt with its .json beside it")
+        threads: int = Field(1, ge=1, le=64, description="torch CPU threads")
+        expected_height: int | None = Field(512, ge=8, description="frame rows; None: any size is resized")
+        expected_width: int | None = Field(256, ge=8, description="frame columns; None: any size")
+        channels_last: bool = True
+
+    inputs = {"image": Image}
+    outputs = {"probability": Sample, "status": OperatorStatus}
+
+    def setup(self, ctx: Context) -> None:
+        torch = _torch()
+        torch.set_num_threads(ctx.config.threads)
+        self.model, self.meta = load_classifier(ctx.config.weights)
+        self.size = int(self.meta["input_size"])
+        if ctx.config.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.skipped = 0
+        ctx.log.info("vertebra classifier %s at %dx%d from %s", self.meta["arch"], self.size, self.size,
+                     ctx.config.weights)
+
+    @staticmethod
+    def frame_problem(msg: Any, cfg: Any) -> str | None:
+        """Why a frame cannot be classified (against the operator's ``Config``), or None."""
+        if msg.encoding not in ("mono8", "8UC1"):
+            return f"encoding {msg.encoding!r}, expected mono8 B-mode"
+        if (cfg.expected_height is not None and msg.height != cfg.expected_height) or \
+                (cfg.expected_width is not None and msg.width != cfg.expected_width):
+            return (f"size {msg.width}x{msg.height} (width x height), expected "
+                    f"{cfg.expected_width}x{cfg.expected_height}")
+        return None
+
+    def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
+        stamp_ns = stamp_ns_of(msg) or 0
+        problem = self.frame_problem(msg, ctx.config)
+        pixels = None
+        if problem is None:
+            try:
+                pixels = array_from_image(msg)
+            except MessageError as exc:
+                problem = str(exc)
+        if problem is not None or pixels is None:
+            self.skipped += 1
+            detail = f"frame at {stamp_ns} ns skipped: {problem}"
+            ctx.log.warning("%s (%d skipped)", detail, self.skipped)
+            yield "status", OperatorStatus(header=header(stamp_ns, msg.header.frame_id), state="skipped",
+                                           detail=detail, skipped=self.skipped)
+            return
+        p = predict(self.model, [pixels], size=self.size, channels_last=ctx.config.channels_last)[0]
+        yield "probability", Sample(header=header(stamp_ns, msg.header.frame_id), value=float(p))
