@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -50,8 +51,11 @@ def test_truth_from_a_real_subject_matches_vertebra_at() -> None:
         assert (c % 2 == 0) == present, (yi, CLASSES[c])
         if present:
             assert CLASSES[c] == level
-    # the JSON a recording carries has no half lengths: same segments, assumed extents
-    approx = TruthLevels.from_ground_truth(patient.ground_truth())
+    # the recorded JSON carries the half lengths: the same truth
+    assert TruthLevels.from_ground_truth(json.loads(json.dumps(patient.ground_truth()))) == truth
+    # a truth without them (recordings made before they were added): same segments, assumed extents
+    older = {k: v for k, v in patient.ground_truth().items() if k != "spinous_half_length_m"}
+    approx = TruthLevels.from_ground_truth(older)
     assert not approx.exact and approx.gap_mid_m == truth.gap_mid_m
     assert np.mean(class_labels(approx, y) == labels) > 0.8
 
