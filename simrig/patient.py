@@ -415,4 +415,5 @@ class Patient:
             "skin_thickness_m": self.skin_thickness_m,
             "fat_thickness_m": self.fat_thickness_m,
             "bump_height_m": self.bump_height_m,
+            "spinous_half_length_m": {v.level: v.spinous_half_length_m for v in vs},
         }

@@ -42,6 +42,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         parse_rate(args.rate)
     except ValueError as exc:
         raise SonoflowError(str(exc)) from exc
+    if args.summary:  # shorthand for the summary sink's path: the main job's documented flag
+        args.overrides.append(f"summary.path={args.summary}")
     zygote = Zygote(args.flow) if not args.no_zygote else None  # imports beside the flow check below
     try:
         flow = _load(args)
@@ -306,6 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start each operator as a fresh interpreter instead of forking a pre-loaded one")
     p.add_argument("--rate", default="1", metavar="R|max",
                    help="sim time: run at most R times real time, or as fast as the operators go (max)")
+    p.add_argument("--summary", metavar="PATH",
+                   help="write the flow's summary as JSON (same as --set summary.path=PATH)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("check", help="validate a flow without running it")

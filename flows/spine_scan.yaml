@@ -1,0 +1,63 @@
+# The main job: one transverse sweep of a simulated subject from the sacrum past L1 (seed ch. 6),
+# the vertebral levels counted by force-ultrasound fusion, and the result against the ground truth.
+#   sonoflow run flows/spine_scan.yaml [--seed N] [--summary PATH]
+# planner -> robot (iiwa, F/T sensor, skin) -> ultrasound emulator -> classifier (ResNet18)
+#   force along the spine + probability along the spine -> fusion (peak detector) -> summary.
+# The seed picks the subject. Ends by itself when the sweep is done; everything is recorded.
+flow: spine-scan
+namespace: spine
+seed: 3
+clock: sim
+operators:
+  - id: planner
+    use: simrig.ops.sweep_planner:SweepPlanner
+    config: {speed_mm_s: 20}   # the seed's protocol: force from BMI, from near S1 to past L1
+    inputs:
+      tick: timer/hz/100
+  - id: robot
+    use: simrig.ops.robot_rig:RobotRig
+    inputs:
+      command: planner/command
+      tick: timer/hz/100
+    start_timeout_s: 60
+  - id: us
+    use: simrig.ops.us_emulator:UsEmulator
+    inputs:
+      probe_pose: robot/probe_pose
+      wrench: robot/wrench
+      frame_tick: timer/hz/13      # the seed's frame rate (L8-3, Datasets I-II)
+    start_timeout_s: 60
+  - id: classifier
+    use: operators.levels.classifier:VertebraClassifier
+    inputs:
+      image: us/image
+    start_timeout_s: 60
+  - id: force
+    use: operators.levels.ops:ForceProcessor
+    inputs:
+      wrench: robot/wrench
+      probe_pose: robot/probe_pose
+  - id: probability
+    use: operators.levels.ops:ProbabilityProcessor
+    config: {sample_rate_hz: 13}
+    inputs:
+      probability: classifier/probability
+      probe_pose: robot/probe_pose
+  - id: fusion
+    use: operators.levels.ops:LevelFusion
+    config: {method: cpd, signals: fusion}
+    inputs:
+      force: force/spatial
+      probability: probability/spatial
+      force_final: force/final
+      probability_final: probability/final
+  - id: summary
+    use: operators.levels.summary:LevelSummary
+    config: {plot: recordings/spine-scan-levels.png}
+    inputs:
+      levels: fusion/levels
+      ground_truth: robot/ground_truth
+      force_final: force/final
+      probability_final: probability/final
+record:
+  path: recordings/{flow}-{seed}.mcap
