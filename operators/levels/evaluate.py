@@ -230,6 +230,12 @@ def sweep_span_m(signals: SpatialSignals) -> tuple[float, float]:
     return (float(y[0]), float(y[-1])) if y.size else (0.0, 0.0)
 
 
+def swept_levels(truth: TruthLevels, span_m: tuple[float, float]) -> tuple[str, ...]:
+    """The scored levels whose spinous tip the sweep passed (all of L5..L1 for a sweep past L1; the
+    quick cohort's 80 mm sweeps end near L4, and a level never swept is not scored)."""
+    return tuple(lv for lv in SCORED_LEVELS if span_m[0] <= truth.tips_m[VERTEBRAE.index(lv)] <= span_m[1])
+
+
 def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]]) -> tuple[list[ScanScore], dict[str, Any]]:
     """Every method on one scan; the scores and the signals/estimates for the figure."""
     from operators.levels.train_tcn import sweep_signals_of
@@ -237,12 +243,14 @@ def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]]) -> tuple
     scores: list[ScanScore] = []
     plot: dict[str, Any] = {"truth": scan.truth, "estimates": {}}
 
+    seed_signals = sweep_signals_of(scan.data, scan.probability)
+    levels = swept_levels(scan.truth, sweep_span_m(seed_signals))
+
     def add(method: str, mode: str, segments: list[LevelSegment], signals: SpatialSignals) -> None:
-        score = score_levels(segments, scan.truth, sweep_m=sweep_span_m(signals))
+        score = score_levels(segments, scan.truth, levels=levels, sweep_m=sweep_span_m(signals))
         scores.append(ScanScore(scan.subject, scan.sweep, scan.height_m, scan.bmi, method, mode, score))
         plot["estimates"][(method, mode)] = segments
 
-    seed_signals = sweep_signals_of(scan.data, scan.probability)
     plot["signals"] = seed_signals
     for mode in ("image", "force", "fusion"):
         add("CPD", mode, estimate_levels(seed_signals, method="cpd", mode=mode).segments, seed_signals)

@@ -176,3 +176,11 @@ def test_a_test_subject_seen_in_training_is_refused(tiny: tuple[Path, Path], tmp
     args = argparse.Namespace(data=str(root), classifier=str(leaky), tcn=[], out=str(tmp_path / "e"), quick=True,
                               sweeps="", max_subjects=None, figures=1, cv=[], threads=1)
     assert run_evaluation(args) == 2
+
+
+def test_only_levels_the_sweep_passed_are_scored() -> None:
+    from operators.levels.evaluate import swept_levels
+
+    t = truth()
+    assert swept_levels(t, (t.tips_m[0] - 0.01, t.tips_m[-1] + 0.01)) == SCORED_LEVELS
+    assert swept_levels(t, (t.tips_m[0] - 0.01, t.tips_m[3] + 0.001)) == ("L5", "L4", "L3")
