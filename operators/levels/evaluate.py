@@ -39,7 +39,15 @@ from numpy.typing import NDArray
 from operators.levels.cpd import cpd_levels
 from operators.levels.dataset import WRENCH_HZ, DatasetError, SweepData, load_manifest, load_subject
 from operators.levels.force import normalise, process_force
-from operators.levels.labels import SCORED_LEVELS, SIGNAL_CHANNELS, VERTEBRAE, LevelSegment, TruthLevels, class_labels
+from operators.levels.labels import (
+    SCORED_LEVELS,
+    SIGNAL_CHANNELS,
+    VERTEBRAE,
+    LevelSegment,
+    TruthLevels,
+    class_labels,
+    truth_segments,
+)
 from operators.levels.metrics import LevelScore, score_levels
 from operators.levels.signals import DEFAULT_SPACING_M, SpatialSignals, estimate_levels
 from operators.levels.spatial import resample_along_spine
@@ -313,7 +321,7 @@ def _fmt(x: float, digits: int = 2) -> str:
 def level_table_markdown(rows: Sequence[dict[str, Any]]) -> list[str]:
     groups = (*HEIGHT_GROUPS, OVERALL)
     head = ("| method | signals | " + " | ".join(f"levels {g}" for g in groups) + " | "
-            + " | ".join(f"mm {g}" for g in groups) + " | all 5 right | scans | seed overall |")
+            + " | ".join(f"mm {g}" for g in groups) + " | scans all right | scans | seed overall |")
     lines = [head, "|" + "---|" * (2 + 2 * len(groups) + 3)]
     for r in rows:
         seed = SEED_ROWS.get((r["method"], r["mode"]))
@@ -346,11 +354,6 @@ def write_csvs(out: Path, rows: Sequence[dict[str, Any]], scans: Sequence[ScanSc
                             s.mode, lr.level, round(lr.iou, 4), lr.distance_mm, int(lr.correct)])
 
 
-def _level_index(classes: NDArray[np.int64]) -> FloatArray:
-    """Class -> the level's number (S1 = 0, L5 = 1 .. L1 = 5; a gap halfway up) for plotting."""
-    return np.asarray(classes, dtype=np.float64) / 2.0
-
-
 def _segments_steps(segments: Sequence[LevelSegment], y_m: FloatArray) -> FloatArray:
     out = np.full(y_m.shape, np.nan)
     for seg in segments:
@@ -368,7 +371,7 @@ def write_figure(path: Path, title: str, plot: dict[str, Any]) -> None:
     signals: SpatialSignals = plot["signals"]
     y = signals.positions_m
     y_mm = y * 1e3
-    truth = _level_index(plot["classes_true"])
+    truth = _segments_steps(truth_segments(plot["truth"], VERTEBRAE), y)
     methods = [m for m in ("CPD", "TCN") if any(k[0] == m for k in plot["estimates"])]
     fig, axes = plt.subplots(3, len(methods), figsize=(5.5 * len(methods), 7), sharex=True, squeeze=False)
     for i, mode in enumerate(("force", "image", "fusion")):
@@ -568,7 +571,8 @@ def markdown(result: dict[str, Any]) -> list[str]:
         lines.append("5-fold cross-validation per architecture: not run for this evaluation (no `--cv` report).")
     lines += ["", "## Levels (Table 6.4): fraction of L5..L1 right (IoU > 0.5), (scans); distance mm mean (std)",
               "", *level_table_markdown(result["levels"]), "",
-              "Distance: over the levels predicted at all. 'all 5 right': fraction of scans with every level right.",
+              "Distance: over the levels predicted at all. 'scans all right': fraction of scans with every scored "
+              "level right (L5..L1 for a sweep past L1; a shorter sweep: the levels it passed).",
               "", "## Failing scans (seed Fig. 6.9)", ""]
     if not result["failing"]:
         lines.append("No scan failed CPD force, CPD fusion or TCN fusion.")
