@@ -272,6 +272,10 @@ def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]]) -> tuple
     box = sweep_signals_of(scan.data, scan.box_labels.astype(np.float64))
     add("Blind box rule", "image", estimate_levels(box, method="cpd", mode="image").segments, box)
     add("Blind box rule + force", "fusion", estimate_levels(box, method="cpd", mode="fusion").segments, box)
+    box_fast = sweep_signals_of(scan.data, scan.box_labels.astype(np.float64), smooth_cutoff_hz=ABLATION_CUTOFF_HZ)
+    for mode in ("image", "fusion"):
+        add(f"Blind box rule {ABLATION_CUTOFF_HZ:g} Hz" + (" + force" if mode == "fusion" else ""), mode,
+            estimate_levels(box_fast, method="cpd", mode=mode).segments, box_fast)
     plot["classes_true"] = class_labels(scan.truth, seed_signals.positions_m)
     return scores, plot
 

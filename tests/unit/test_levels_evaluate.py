@@ -149,15 +149,16 @@ def test_quick_evaluation_writes_every_row_and_file(tiny: tuple[Path, Path], tin
     out = tmp_path / "eval"
     md = (out / "evaluation.md").read_text()
     for row in ("| CPD | image", "| CPD | force", "| CPD | fusion", "| CPD 1 Hz | force", "| TCN | fusion",
-                "| Band-pass peak counter | force", "| Blind box rule | image", "| majority class"):
+                "| Band-pass peak counter | force", "| Blind box rule | image",
+                "| Blind box rule 1 Hz | image", "| majority class"):
         assert row in md
     assert "not run" in md  # no cross-validation report given
     with (out / "levels_table.csv").open() as f:
         table = list(csv.DictReader(f))
-    assert len(table) == 10 * 4  # 10 method rows x (3 groups + overall)
+    assert len(table) == 12 * 4  # 12 method rows x (3 groups + overall)
     with (out / "levels_per_scan.csv").open() as f:
         per_scan = list(csv.DictReader(f))
-    assert len(per_scan) == 10 * 2 * len(SCORED_LEVELS)  # --quick: 2 test subjects
+    assert len(per_scan) == 12 * 2 * len(SCORED_LEVELS)  # --quick: 2 test subjects
     assert (out / "degraded_frames.png").stat().st_size > 1000
     assert len(list(out.glob("levels_*_*.png"))) == 1
     result = json.loads((out / "evaluation.json").read_text())
