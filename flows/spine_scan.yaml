@@ -34,12 +34,16 @@ operators:
     start_timeout_s: 60
   - id: force
     use: operators.levels.ops:ForceProcessor
+    # 1 Hz, not the seed's 0.3 Hz: at its own 20 mm/s the vertebrae pass at about 0.57 Hz, which a
+    # zero-phase 2nd-order 0.3 Hz low-pass keeps at 0.09 of its amplitude (docs/levels.md); the
+    # evaluation reports both.
+    config: {smooth_cutoff_hz: 1.0}
     inputs:
       wrench: robot/wrench
       probe_pose: robot/probe_pose
   - id: probability
     use: operators.levels.ops:ProbabilityProcessor
-    config: {sample_rate_hz: 13}
+    config: {sample_rate_hz: 13, smooth_cutoff_hz: 1.0}
     inputs:
       probability: classifier/probability
       probe_pose: robot/probe_pose
