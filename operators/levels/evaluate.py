@@ -611,18 +611,6 @@ def run_evaluation(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="cohort directory from `sonoflow dataset spine` (its test split)")
-    p.add_argument("--classifier", required=True, help="classifier weights (.pt with .json beside)")
-    p.add_argument("--tcn", nargs="*", default=[], help="MS-TCN weights from `sonoflow train tcn` (one per mode)")
-    p.add_argument("--out", required=True, help="directory for evaluation.md, CSVs, JSON and PNGs")
-    p.add_argument("--quick", action="store_true", help="2 test subjects, box rule fitted on 2, one figure")
-    p.add_argument("--sweeps", default="protocol", help="sweeps scored, by name prefix (comma list; a subject "
-                                                        "without one is scored on all its sweeps); '' for all")
-    p.add_argument("--max-subjects", type=int, default=None, help="score only the first N test subjects")
-    p.add_argument("--figures", type=int, default=3, help="scans drawn like seed Fig. 6.11")
-    p.add_argument("--cv", nargs="*", default=[], help="`sonoflow train classifier --folds 5` JSON reports")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
 
 
-__all__ = ["SCORED_LEVELS", "add_arguments", "evaluate", "height_group", "run_evaluation", "summary_rows"]
+__all__ = ["SCORED_LEVELS", "evaluate", "height_group", "run_evaluation", "summary_rows"]

@@ -35,6 +35,7 @@ from operators.levels.dataset import (
     load_subject,
     manifest_sha256,
 )
+from operators.levels.eval_args import SEED_EPOCHS
 from operators.levels.force import SMOOTH_CUTOFF_HZ
 from operators.levels.labels import SIGNAL_CHANNELS, TruthLevels, class_labels
 from operators.levels.signals import (
@@ -46,7 +47,6 @@ from operators.levels.signals import (
 )
 
 Progress = Callable[[str], None]
-SEED_EPOCHS = 110
 MODES: tuple[str, ...] = ("image", "force", "fusion")
 
 
@@ -198,15 +198,3 @@ def run_training(args: argparse.Namespace) -> int:
         print(f"error: {exc}")
         return 2
     return 0
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="cohort directory from `sonoflow dataset spine`")
-    p.add_argument("--classifier", required=True, help="classifier weights (.pt with .json beside)")
-    p.add_argument("--out", required=True, help="directory for tcn-MODE.pt and tcn-MODE.json")
-    p.add_argument("--modes", default="image,force,fusion", help="signals to train a network on (comma list)")
-    p.add_argument("--epochs", type=int, default=SEED_EPOCHS, help=f"default {SEED_EPOCHS} (the seed's)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--val-fraction", type=float, default=0.2, help="training subjects held back for validation")
-    p.add_argument("--sweeps", default=None, help="only sweeps whose names start with these (comma list)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
