@@ -31,16 +31,19 @@ from operators.levels.dataset import resize_frame
 from operators.levels.train import cpu_model
 
 
-def timed(run: Callable[[np.ndarray], Any], frames: list[np.ndarray], warmup: int = 3) -> tuple[float, float]:
-    """Median and 90th percentile ms per frame of ``run`` over ``frames`` (after ``warmup`` calls)."""
+def timed(run: Callable[[np.ndarray], Any], frames: list[np.ndarray], warmup: int = 3) -> tuple[float, float, float]:
+    """Median and 90th percentile wall ms per frame of ``run`` over ``frames`` (after ``warmup`` calls),
+    and the median CPU ms of this process per frame (all threads): on a shared machine the wall time
+    counts the other processes' turns too, the CPU time does not."""
     for f in frames[:warmup]:
         run(f)
-    times = []
+    times, cpu = [], []
     for f in frames:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         run(f)
         times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times), float(np.percentile(times, 90))
+        cpu.append((time.process_time() - c) * 1e3)
+    return statistics.median(times), float(np.percentile(times, 90)), statistics.median(cpu)
 
 
 def frame_path(model: Any, size: int, *, channels_last: bool) -> Callable[[np.ndarray], Any]:
@@ -81,14 +84,14 @@ def main() -> None:
         model, size = build_model("resnet18").eval(), args.size
         print(f"model: resnet18 random init at {size}x{size} (no shipped weights; timing does not depend on them)")
 
-    rows: list[tuple[str, float, float]] = []
+    rows: list[tuple[str, float, float, float]] = []
     eager = frame_path(model, size, channels_last=False)
-    rows.append((f"resnet18 {size} eager NCHW (baseline)", *timed(eager, frames)))
+    rows.append((f"resnet18 {size} eager NCHW (baseline, operator)", *timed(eager, frames)))
     cl_model = build_model("resnet18").eval()
     cl_model.load_state_dict(model.state_dict())
     cl_model = cl_model.to(memory_format=torch.channels_last)
     operator_path = frame_path(cl_model, size, channels_last=True)
-    rows.append((f"resnet18 {size} eager channels-last (operator)", *timed(operator_path, frames)))
+    rows.append((f"resnet18 {size} eager channels-last", *timed(operator_path, frames)))
     example = _grey_to_imagenet(torch.from_numpy(resize_frame(frames[0], size)[None])).contiguous(
         memory_format=torch.channels_last)
     with torch.inference_mode():
@@ -113,9 +116,10 @@ def main() -> None:
             rows.append((f"{arch} {size} eager channels-last", *timed(frame_path(m, size, channels_last=True),
                                                                       frames[: max(10, args.frames // 4)])))
     base = rows[0][1]
-    print(f"\n{'path':52s} {'median ms':>10s} {'p90 ms':>8s} {'vs baseline':>12s}")
-    for name, med, p90 in rows:
-        print(f"{name:52s} {med:10.1f} {p90:8.1f} {base / med:11.2f}x")
+    base_cpu = rows[0][3]
+    print(f"\n{'path':52s} {'median ms':>10s} {'p90 ms':>8s} {'vs baseline':>12s} {'CPU ms':>8s} {'CPU vs base':>12s}")
+    for name, med, p90, cpu in rows:
+        print(f"{name:52s} {med:10.1f} {p90:8.1f} {base / med:11.2f}x {cpu:8.1f} {base_cpu / cpu:11.2f}x")
     print("goal: at most 15 ms per frame (30 Hz with room)")
     print("\nweights file sizes (parameters x bytes): ", end="")
     sizes = []

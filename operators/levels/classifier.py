@@ -2,10 +2,10 @@
 
 The seed compared ResNet18, DenseNet121 and VGG11-BN (Table 6.2); the definitions are torchvision's
 (``weights=None``, two classes; ImageNet weights cannot be downloaded here, a local state_dict can
-be given as the starting point).  The grey frame is replicated to three channels and normalised
-with the ImageNet mean and standard deviation, rather than adapting the first convolution: the
-networks stay exactly torchvision's, so an ImageNet state_dict loads unchanged, and the extra cost
-is the first layer's two more input planes (about 2 % of ResNet18's work).  The vertebra
+be given as the starting point).  The grey frame is standardised per frame and replicated to three
+channels, rather than adapting the first convolution: the networks stay exactly torchvision's, so
+an ImageNet state_dict loads unchanged, and the extra cost is the first layer's two more input
+planes (about 2 % of ResNet18's work).  The vertebra
 probability is the softmax of the second logit (class 1 = vertebra, as the seed's labels).
 
 Frames are resized to the model's input size with :func:`operators.levels.dataset.resize_frame`, the
@@ -31,8 +31,9 @@ from sonoflow.messages import Image, Sample, array_from_image, header, message_c
 from sonoflow.operator import Context, Operator, Yields
 
 ARCHS: tuple[str, ...] = ("resnet18", "densenet121", "vgg11_bn")
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+FRAME_STD_FLOOR = 0.02
+"""Standard deviation (of grey/255) below which a frame is not scaled up: a blank frame stays flat."""
+INPUT_NORMALISATION = "per_frame"
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "resnet18-128.pt"
 OperatorStatus: Any = message_class("sonoflow_msgs/msg/OperatorStatus")
@@ -59,12 +60,15 @@ def build_network(arch: str) -> Any:
 
 
 def _grey_to_imagenet(x: Any) -> Any:
-    """(N, H, W) uint8 -> (N, 3, H, W) float, the grey plane replicated and ImageNet-normalised."""
+    """(N, H, W) uint8 -> (N, 3, H, W) float: each frame standardised (its own mean and standard
+    deviation) and the grey plane replicated.  Per-frame standardisation removes what the session's
+    gain and dynamic range do to the grey levels (an offset and a scale), which a network trained on
+    a few subjects otherwise takes for anatomy (a new subject's frames all fell in one class)."""
     torch = _torch()
-    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
-    grey = x.to(torch.float32).unsqueeze(1) / 255.0
-    return (grey.expand(-1, 3, -1, -1) - mean) / std
+    grey = x.to(torch.float32) / 255.0
+    mean = grey.mean(dim=(1, 2), keepdim=True)
+    std = grey.std(dim=(1, 2), keepdim=True).clamp_min(FRAME_STD_FLOOR)
+    return ((grey - mean) / std).unsqueeze(1).expand(-1, 3, -1, -1)
 
 
 def build_model(arch: str, *, init_weights: Path | str | None = None) -> Any:
@@ -199,6 +203,9 @@ def load_classifier(path: Path | str) -> tuple[Any, dict[str, Any]]:
     for key in ("arch", "input_size"):
         if key not in meta:
             raise ClassifierError(f"{meta_file}: no {key!r}")
+    if meta.get("input_normalisation", INPUT_NORMALISATION) != INPUT_NORMALISATION:
+        raise ClassifierError(f"{meta_file}: input normalisation {meta['input_normalisation']!r}, this code feeds "
+                              f"{INPUT_NORMALISATION!r}")
     digest = meta.get("weights_sha256")
     if digest is not None and digest != file_sha256(path):
         raise ClassifierError(f"{path}: sha256 differs from {meta_file} (the weights were replaced after training)")
@@ -230,7 +237,8 @@ class VertebraClassifier(Operator):
         threads: int = Field(1, ge=1, le=64, description="torch CPU threads")
         expected_height: int | None = Field(512, ge=8, description="frame rows; None: any size is resized")
         expected_width: int | None = Field(256, ge=8, description="frame columns; None: any size")
-        channels_last: bool = True
+        channels_last: bool = Field(False, description="channels-last memory layout (slower here: "
+                                                       "benchmarks/bench_classifier.py)")
 
     inputs = {"image": Image}
     outputs = {"probability": Sample, "status": OperatorStatus}

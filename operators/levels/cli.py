@@ -47,13 +47,16 @@ def cmd_dataset_spine(args: argparse.Namespace) -> int:
 
 def cmd_train_classifier(args: argparse.Namespace) -> int:
     from operators.levels.dataset import DatasetError
-    from operators.levels.train import TrainConfig, cross_validate, train_and_save
+    from operators.levels.train import TrainConfig, cross_validate, score_weights, train_and_save
 
     cfg = TrainConfig(arch=args.arch, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       threads=args.threads, sweeps=tuple(args.sweeps.split(",")) if args.sweeps else None,
                       init_weights=str(args.init_weights) if args.init_weights else None,
                       max_frames=args.max_frames, store=args.store)
     try:
+        if args.score:
+            print(score_weights(Path(args.data), Path(args.score), sweeps=cfg.sweeps))
+            return 0
         if args.folds:
             out = Path(args.out) if args.out else None
             report: Any = cross_validate(Path(args.data), cfg, folds=args.folds, out=out,
@@ -104,6 +107,8 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
                    help="weights file storage: float16 halves it, int8 (per output channel, dequantised at load) "
                         "quarters it (ResNet18: 45 / 22 / 11 MB)")
     t.add_argument("--folds", type=int, default=0, help="K-fold cross-validation by subject instead of one model")
+    t.add_argument("--score", default=None, metavar="WEIGHTS.pt",
+                   help="no training: score these weights on --data's test split and write it into their JSON")
     t.add_argument("--out", default=None, help="WEIGHTS.pt (metadata beside it as WEIGHTS.json); with --folds a "
                                                "JSON report")
     t.set_defaults(func=cmd_train_classifier)

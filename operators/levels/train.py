@@ -304,8 +304,8 @@ def train_and_save(root: Path, out: Path, cfg: TrainConfig, progress: Progress |
 
     meta = {
         "arch": cfg.arch, "input_size": size, "classes": ["gap", "vertebra"],
-        "input": "grey frame resized (cv2 INTER_AREA) to input_size, /255, replicated to 3 channels, ImageNet "
-                 "mean/std", "train_config": asdict(cfg), "seed": cfg.seed,
+        "input": "grey frame resized (cv2 INTER_AREA) to input_size, /255, standardised per frame, replicated to "
+                 "3 channels", "input_normalisation": "per_frame", "train_config": asdict(cfg), "seed": cfg.seed,
         "data": {"path": str(root), "manifest_sha256": manifest_sha256(root), "generated_at": manifest["git_revision"],
                  "train_subjects": train_seeds, "val_subjects": val_seeds, "test_subjects": test_seeds,
                  "train_frames": int(len(train.labels) if cfg.max_frames is None else min(cfg.max_frames,
@@ -323,6 +323,31 @@ def train_and_save(root: Path, out: Path, cfg: TrainConfig, progress: Progress |
                      f"(confusion [[TN, FP], [FN, TP]] {c['confusion']}); shadow-box rule {b['accuracy']:.3f}; "
                      f"majority class {c['majority']:.3f}")
     return "\n".join(lines)
+
+
+def score_weights(root: Path, weights: Path, *, sweeps: Sequence[str] | None = None) -> str:
+    """Score trained weights on ``root``'s test split beside the shadow-box rule (threshold fitted on the
+    subjects the weights were trained on, from their metadata) and write the result into WEIGHTS.json
+    as ``test`` (the weights themselves are untouched)."""
+    from operators.levels.classifier import load_classifier, metadata_path
+
+    model, meta = load_classifier(weights)
+    test_seeds = _test_seeds(root)
+    if not test_seeds:
+        raise DatasetError(f"{root}: the manifest has no test subjects")
+    trained_on = sorted(set(meta["data"]["train_subjects"]) | set(meta["data"].get("val_subjects", [])))
+    overlap = sorted(set(trained_on) & set(test_seeds))
+    if overlap:
+        raise DatasetError(f"{root}: test subjects {overlap} were used to train {weights}")
+    result = evaluate_with_baseline(root, model, int(meta["input_size"]), meta["data"]["train_subjects"],
+                                    test_seeds, sweeps)
+    result["data"] = {"path": str(root), "manifest_sha256": manifest_sha256(root)}
+    meta["test"] = result
+    metadata_path(weights).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    c, b = result["classifier"], result["shadow_box_baseline"]
+    return (f"{weights}: test subjects {result['subjects']}, {c['frames']} frames: {meta['arch']} accuracy "
+            f"{c['accuracy']:.3f} (confusion [[TN, FP], [FN, TP]] {c['confusion']}); shadow-box rule "
+            f"{b['accuracy']:.3f}; majority class {c['majority']:.3f}")
 
 
 def cross_validate(root: Path, cfg: TrainConfig, *, folds: int = 5, out: Path | None = None,
