@@ -73,7 +73,21 @@ def cmd_train_classifier(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_tcn(args: argparse.Namespace) -> int:
+    from operators.levels.train_tcn import run_training
+
+    return run_training(args)
+
+
+def cmd_evaluate_spine(args: argparse.Namespace) -> int:
+    from operators.levels.evaluate import run_evaluation
+
+    return run_evaluation(args)
+
+
 def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
+    from operators.levels.eval_args import add_evaluate_arguments, add_train_tcn_arguments  # argparse only
+
     del sub
     d = groups["dataset"].add_parser(
         "spine", help="simulated cohort like the seed's Datasets I-II (frames, labels, wrench, ground truth)")
@@ -112,3 +126,10 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     t.add_argument("--out", default=None, help="WEIGHTS.pt (metadata beside it as WEIGHTS.json); with --folds a "
                                                "JSON report")
     t.set_defaults(func=cmd_train_classifier)
+
+    tcn = groups["train"].add_parser("tcn", help="train the multi-stage TCN on image, force and fusion signals")
+    add_train_tcn_arguments(tcn)
+    tcn.set_defaults(func=cmd_train_tcn)
+    e = groups["evaluate"].add_parser("spine", help="level counting on held-out subjects (seed Tables 6.2-6.4)")
+    add_evaluate_arguments(e)
+    e.set_defaults(func=cmd_evaluate_spine)
