@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 run: setup
-	$(VENV)/bin/sonoflow run flows/demo.yaml
+	$(VENV)/bin/sonoflow run flows/spine_scan.yaml
 
 lint: setup
 	$(VENV)/bin/ruff check .
