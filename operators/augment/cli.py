@@ -136,8 +136,64 @@ def cmd_augment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """``sonoflow evaluate augmentation``: the Table 7.2 experiment (operators/augment/experiment.py)."""
+    import dataclasses
+    from pathlib import Path
+
+    from operators.augment.datasets import DatasetError
+    from operators.augment.experiment import PROFILES, run_experiment
+
+    cfg = PROFILES[args.profile]
+    given = (("rows", tuple(args.row) if args.row else None), ("folds", args.folds), ("run_folds", args.run_folds),
+             ("subjects", args.subjects), ("frames", args.frames), ("seg_epochs", args.seg_epochs),
+             ("cls_epochs", args.cls_epochs), ("pymust_images", args.pymust), ("seed", args.seed), ("lr", args.lr))
+    overrides: dict[str, Any] = {k: v for k, v in given if v is not None}
+    if args.size:
+        try:
+            rows_px, cols_px = (int(v) for v in args.size.lower().split("x"))
+        except ValueError:
+            print(f"error: --size {args.size!r}: expected ROWSxCOLS, e.g. 96x48")
+            return 2
+        overrides.update(rows_px=rows_px, cols_px=cols_px)
+    cfg = dataclasses.replace(cfg, **overrides)
+    try:
+        cfg.validate()
+        res = run_experiment(cfg, Path(args.out), cache=None if args.no_cache else Path(args.cache))
+    except (ValueError, DatasetError) as exc:
+        print(f"error: {exc}")
+        return 2
+    print((Path(args.out) / "results.md").read_text())
+    print(f"wrote {args.out}/results.md, results.csv, summary.csv, augmentations.png "
+          f"({res.timings['wall_s']:.0f} s wall, {res.timings['cpu_s']:.0f} s CPU)")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
-    """Add ``sonoflow augment``."""
+    """Add ``sonoflow augment`` and ``sonoflow evaluate augmentation``."""
+    e = groups["evaluate"].add_parser(
+        "augmentation", help="seed Table 7.2: U-Net / DenseNet121 trained with each augmentation, 5-fold by subject",
+        description="Rows none, classical, reverberation, deformation, snr, all, usaugment, trivialaugment; test "
+                    "sets: held-out rig subjects, a shifted rig set, PyMUST phantoms. Writes results.md, "
+                    "results.csv, summary.csv and augmentations.png into --out. Data cached under --cache.")
+    e.add_argument("--profile", choices=["quick", "medium", "full"], default="quick",
+                   help="quick: CI, 2-3 min; medium: about 40 min on 2 shared cores; full: days on 2 cores")
+    e.add_argument("--out", required=True, help="output directory")
+    e.add_argument("--row", action="append", metavar="ROW", help="run only these rows (repeatable)")
+    e.add_argument("--folds", type=int, help="subject folds in the split")
+    e.add_argument("--run-folds", type=int, help="how many of the folds to run")
+    e.add_argument("--subjects", type=int, help="rig subjects in the 5-fold pool")
+    e.add_argument("--frames", type=int, help="frames per subject")
+    e.add_argument("--size", help="training size ROWSxCOLS (both divisible by 8)")
+    e.add_argument("--seg-epochs", type=int, help="U-Net epochs")
+    e.add_argument("--cls-epochs", type=int, help="DenseNet121 epochs")
+    e.add_argument("--pymust", type=int, help="PyMUST phantoms in the test set (0: none)")
+    e.add_argument("--lr", type=float, help="Adam learning rate (seed: 0.01)")
+    e.add_argument("--seed", type=int, help="seed of folds, initial weights and augmentation draws")
+    e.add_argument("--cache", default="datasets/augment", help="cache directory (default datasets/augment)")
+    e.add_argument("--no-cache", action="store_true", help="render everything, write no cache")
+    e.set_defaults(func=cmd_evaluate)
+
     p = sub.add_parser("augment", help="apply a (physics-inspired) ultrasound augmentation to an image and mask",
                        description="Seed ch. 7: deformation, reverberation and snr need a bone mask (> 0 = bone); "
                                    "rotation, translation, scaling, shearing, brightness, hflip, vflip do not. "
