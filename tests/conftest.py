@@ -13,6 +13,9 @@ import pytest
 from sonoflow.mcapio import read_recording
 
 REPO = Path(__file__).resolve().parents[1]
+# albumentations (under usaugment, an outside baseline of the augmentation experiment) would ask PyPI
+# for a newer release at import: no network from tests.
+os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")
 
 
 def sonoflow_cmd(*args: str) -> list[str]:
