@@ -201,7 +201,9 @@ def scaled_overrides(rows: int) -> dict[str, dict[str, Any]]:
 
 class UsAugmenter:
     """usaugment's four transforms (p 0.25 each, defaults) on the frame as float [0, 1]. They draw
-    from Python's and numpy's global generators, so those are seeded per sample and restored."""
+    from Python's and numpy's global generators, so those are seeded per sample and restored.
+    An output pixel that is not finite (the medium run met one: numpy warned on the uint8 cast; not
+    traced to a transform) keeps its input value; ``nonfinite`` counts the samples."""
 
     def __init__(self, p: float = 0.25) -> None:
         import albumentations as A
@@ -209,6 +211,7 @@ class UsAugmenter:
 
         self.pipe = A.Compose([DepthAttenuation(p=p), GaussianShadow(p=p), HazeArtifact(p=p), SpeckleReduction(p=p)],
                               additional_targets={"scan_mask": "mask"})
+        self.nonfinite = 0
 
     def __call__(self, image: UInt8Array, mask: UInt8Array, seed: int) -> tuple[UInt8Array, UInt8Array]:
         py_state, np_state = random.getstate(), np.random.get_state()
@@ -220,7 +223,12 @@ class UsAugmenter:
         finally:
             random.setstate(py_state)
             np.random.set_state(np_state)
-        return np.clip(np.rint(np.asarray(out) * 255.0), 0, 255).astype(np.uint8), mask
+        arr = np.asarray(out, np.float32) * np.float32(255.0)
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            self.nonfinite += 1
+            arr[bad] = image[bad]
+        return np.clip(np.rint(arr), 0, 255).astype(np.uint8), mask
 
 
 GEOMETRIC_TA_OPS = ("ShearX", "ShearY", "TranslateX", "TranslateY", "Rotate")
@@ -597,6 +605,10 @@ def run_experiment(cfg: ExperimentConfig, out: Path, *, cache: Path | None = CAC
                 log(f"fold {fold} {row:14s} seg loss {s_loss['loss']:.3f} cls loss {c_loss['loss']:.3f} | held-out "
                     f"Dice {held.get('dice', math.nan):.3f} HD {held.get('hd_mm', math.nan):.1f} mm acc "
                     f"{held.get('acc', math.nan):.3f} F1 {held.get('f1', math.nan):.3f} ({dt:.0f} s)")
+        us = augmenters.get("usaugment")
+        if isinstance(us, UsAugmenter) and us.nonfinite:
+            res.notes.append(f"usaugment returned non-finite pixels in {us.nonfinite} training samples; "
+                             "those pixels kept their input value")
         out.mkdir(parents=True, exist_ok=True)
         write_grid(out / "augmentations.png", pool, cfg)
     finally:

@@ -356,3 +356,26 @@ def test_pymust_phantom_is_deterministic_and_labelled(tmp_path: Path) -> None:
     assert a["bmode"][bone].mean() > 3 * a["bmode"][~bone].mean()  # the label sits on the bright echo
     s = D.pymust_set([spec], 32, 16, cache=tmp_path)
     assert len(s) == 1 and s.images.shape == (1, 32, 16)
+
+
+def test_usaugment_nan_pixels_keep_their_input_value() -> None:
+    """The medium run met a usaugment output that did not cast to uint8 (NaN or inf): such pixels
+    keep their input value and are counted."""
+    image, mask = _frame()
+    us = E.UsAugmenter(p=1.0)
+
+    class Broken:
+        def set_random_seed(self, seed: int) -> None:
+            pass
+
+        def __call__(self, **data: np.ndarray) -> dict[str, np.ndarray]:
+            out = data["image"].copy()
+            out[3, 4], out[5, 6] = np.nan, np.inf
+            return {"image": out}
+
+    us.pipe = Broken()
+    out, _ = us(image, mask, 1)
+    assert us.nonfinite == 1
+    assert out[3, 4] == image[3, 4] and out[5, 6] == image[5, 6]
+    assert np.array_equal(np.delete(out.ravel(), [3 * 32 + 4, 5 * 32 + 6]),
+                          np.delete(image.ravel(), [3 * 32 + 4, 5 * 32 + 6]))
