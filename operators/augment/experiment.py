@@ -206,6 +206,9 @@ class UsAugmenter:
     traced to a transform) keeps its input value; ``nonfinite`` counts the samples."""
 
     def __init__(self, p: float = 0.25) -> None:
+        import os
+
+        os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")  # no version check over the network on import
         import albumentations as A
         from usaugment.albumentations import DepthAttenuation, GaussianShadow, HazeArtifact, SpeckleReduction
 

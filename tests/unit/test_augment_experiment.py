@@ -342,7 +342,6 @@ def test_tiny_experiment_writes_every_row(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_pymust_phantom_is_deterministic_and_labelled(tmp_path: Path) -> None:
-    pytest.importorskip("pymust")
     spec = D.PhantomSpec(1, "vertebra", depth_m=0.03, grid_rows=64, grid_cols=32, scatterers_per_cm2=10.0)
     a, _info = D.phantom(spec, cache=tmp_path)
     files = list((tmp_path / "pymust").glob("*.npz"))
