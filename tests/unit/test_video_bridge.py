@@ -293,7 +293,9 @@ def _unblock_fifo_opens(fifo: Path) -> None:
             return
 
 
-def test_a_live_device_that_stops_delivering_is_reported_and_reopened(tmp_path: Path) -> None:
+def test_a_live_device_that_stops_delivering_is_reported_and_reopened(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     stream = write_video(tmp_path / "stream.avi", [scene(k, colour=False) for k in range(10)]).read_bytes()
     fifo = tmp_path / "grabber"
     os.mkfifo(fifo)
@@ -340,8 +342,14 @@ def test_a_live_device_that_stops_delivering_is_reported_and_reopened(tmp_path: 
         writer.join(5)
         _unblock_fifo_opens(fifo)  # the third open, waiting for a device that does not come back
     assert runner.error is None
-    got = images(out)
-    assert [bar_index(pixels_of(m), 0) for m in got] == list(range(10)) * 2
+    got = [bar_index(pixels_of(m), 0) for m in images(out)]
+    # A live device keeps the freshest frames: on a loaded machine the reader may drop one when
+    # publishing falls behind, and says how many. What arrives is the streams in order, less those.
+    dropped = sum(int(r.getMessage().split(": ")[-1].split()[0]) for r in caplog.records
+                  if "frames dropped because publishing fell behind" in r.getMessage())
+    assert len(got) + dropped == 20 and dropped <= 2
+    expected = iter(list(range(10)) * 2)
+    assert all(any(k == e for e in expected) for k in got), got  # an ordered subsequence
     # A loaded machine may pause a stream for over stall_after_s anywhere: such extra stalls are true
     # reports, so each segment between losses is compared by whether it stalled, not how often.
     segments: list[list[str]] = [[]]
@@ -354,7 +362,8 @@ def test_a_live_device_that_stops_delivering_is_reported_and_reopened(tmp_path: 
     assert segments[1][-2:] == ["connected", "disconnected"]  # the held frame, then the hang-up
     assert segments[2][:1] == ["connecting"]
     lost = [m for port, m in out if port == "status" and m.state == "disconnected"]
-    assert [m.received for m in lost] == [10, 20] and "read() returned False" in lost[0].detail
+    assert 10 - dropped <= lost[0].received <= 10 and lost[1].received == len(got)  # published, less drops
+    assert "read() returned False" in lost[0].detail
     assert [m.peer for m in lost] == [str(fifo)] * 2
 
 
