@@ -292,7 +292,7 @@ class Launcher:
         while True:
             now = time.monotonic()
             self._reap(now)
-            if not any(c.running or c.restart_at is not None for c in self.children.values()):
+            if not self.busy():
                 break
             wants_stop = (
                 self.interrupts > 0
@@ -330,6 +330,13 @@ class Launcher:
             self.console.line(summary)
         ok = all(c.outcome == "done" for c in self.children.values())
         return 0 if ok and not self.failed else 1
+
+    def busy(self) -> bool:
+        """True while an operator runs, waits to restart, or has exited unreaped. The last matters:
+        a child that exits between ``_reap`` and this check would otherwise end the flow with no
+        outcome, and a clean run would exit 1 (seen under load)."""
+        return any(c.running or c.restart_at is not None or (c.proc is not None and c.exit_code is None)
+                   for c in self.children.values())
 
     def _wait_ready(self, children: list[Child], timeout_s: float | None) -> bool:
         """Wait for each child's liveliness token within its start deadline; a child that exits fails."""
@@ -499,6 +506,7 @@ class Launcher:
                 extra.append(f"undecodable {sum(st.undecodable.values())}")
             if st.shm.get("exhausted") or st.shm.get("unavailable"):  # large payloads sent by copy instead
                 extra.append(f"shm exhausted {st.shm.get('exhausted', 0)} unavailable {st.shm.get('unavailable', 0)}")
+            extra += st.fields_text()
             if c.restarts:
                 extra.append(f"restarts {c.restarts}")
             if st.waiting_for and c.running:
