@@ -369,6 +369,11 @@ class RobotSim:
         """Hand a command to the safety supervisor; a refusal is returned and also reported."""
         return self._safety.submit(command, self.sim_time_ns)
 
+    @property
+    def refusal_counts(self) -> dict[str, int]:
+        """Commands refused since the rig was made, per reason code (kept across reset_safety)."""
+        return {str(code): n for code, n in sorted(self._safety.refusal_counts.items())}
+
     def reset_safety(self) -> None:
         """Clear latched faults (lost contact, retraction); the robot idles until commanded."""
         self._safety.reset()

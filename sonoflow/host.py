@@ -158,11 +158,23 @@ class OperatorHost:
         self._merge = StampMerge(ports, unordered=unordered_inputs, lags=lagged_inputs)
         self.operator = cls()
         self._stopped = False
+        self._setup_done = False
         self.received = 0
         self.emitted = 0
 
     def setup(self) -> None:
         self.operator.setup(self.ctx)
+        self._setup_done = True
+
+    def status_fields(self) -> dict[str, Any]:
+        """The operator's own status fields (none before its setup returned). A hook that raises
+        is reported in them instead of hiding the node's status (or the error it is reporting)."""
+        if not self._setup_done:
+            return {}
+        try:
+            return dict(self.operator.status_fields())
+        except Exception as exc:  # reported in the status block, not swallowed
+            return {"status_fields_error": f"{type(exc).__name__}: {exc}"}
 
     @property
     def data_ended(self) -> bool:

@@ -266,7 +266,7 @@ class Node:
             missed=sum(self.gaps.missed.values()),
             dropped_by_key={q.key: q.dropped for q in self.inbox.ports.values() if q.dropped},
             undecodable=self.undecodable, waiting_for=self.waiting_for, error=error,
-            shm=self.shm.stats.as_dict(),
+            shm=self.shm.stats.as_dict(), fields=self.host.status_fields(),
         )
         self._status_pub.put(status.encode())
 

@@ -66,6 +66,12 @@ class Operator:
         """Flush: called once, after the inputs ended or the operator finished."""
         return None
 
+    def status_fields(self) -> Mapping[str, Any]:
+        """Operator-specific counts for the status block (JSON values: numbers, strings, dicts of
+        them), e.g. a robot's refusals per reason. The node reads it twice a second, also after
+        on_stop, so keep it cheap and safe then; the launcher board and the recording show it."""
+        return {}
+
 
 class SourceIO(Protocol):
     """What the runtime gives a source's device thread."""

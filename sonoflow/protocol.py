@@ -108,10 +108,28 @@ class Status:
     error: str | None = None
     shm: dict[str, int] = field(default_factory=dict)
     """The process's shared-memory pool counts (sonoflow.shm.ShmStats): shared, exhausted, unavailable."""
+    fields: dict[str, Any] = field(default_factory=dict)
+    """The operator's own fields (Operator.status_fields), e.g. the robot's refusals per reason."""
 
     @property
     def dropped(self) -> int:
         return sum(self.dropped_by_key.values())
+
+    def fields_text(self, max_chars: int = 60) -> list[str]:
+        """The operator's fields as short board entries (``refused 3 (not_finite 2, stale 1)``);
+        empty ones are left out."""
+        parts = []
+        for name, value in self.fields.items():
+            if not value:
+                continue
+            if isinstance(value, dict):
+                total = sum(v for v in value.values() if isinstance(v, int | float))
+                inner = ", ".join(f"{k} {v}" for k, v in value.items())
+                parts.append(f"{name} {total:g} ({inner})")
+            else:
+                text = str(value)
+                parts.append(f"{name} {text if len(text) <= max_chars else text[:max_chars - 3] + '...'}")
+        return parts
 
     def encode(self) -> bytes:
         """JSON, with the totals tools read (``in``, ``out``, ``dropped``) beside the fields."""
@@ -124,6 +142,7 @@ class Status:
         try:
             data: Any = json.loads(payload)
             fields = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
-            return cls(**fields)
+            status = cls(**fields)
+            return status if isinstance(status.fields, dict) else None
         except (ValueError, TypeError, AttributeError):
             return None

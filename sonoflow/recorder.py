@@ -45,6 +45,8 @@ END_WAIT_S = 2.0
 ACK_EVERY = 32
 """Sim time: acknowledge a key at least every this many written messages (and whenever idle)."""
 _STOP = object()
+OPERATOR_FIELDS_METADATA = "sonoflow.operator_fields"
+"""``operator:field`` -> JSON of each operator's last own status fields (e.g. the robot's refusals)."""
 
 
 
@@ -117,6 +119,7 @@ class Recorder:
         )
         self.dropped_by_operator: dict[str, dict[str, int]] = {}
         self.shm_by_operator: dict[str, dict[str, int]] = {}
+        self.fields_by_operator: dict[str, dict[str, Any]] = {}
         self._subs.append(session.declare_subscriber(status_key(flow.namespace), self._on_status))
         self._status = session.declare_publisher(status_key(flow.namespace, RECORDER_ID))
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
@@ -139,6 +142,8 @@ class Recorder:
             self.dropped_by_operator[status.id] = dict(status.dropped_by_key)
         if status is not None and status.shm:  # pool exhaustion belongs in the file too
             self.shm_by_operator[status.id] = dict(status.shm)
+        if status is not None and status.fields:
+            self.fields_by_operator[status.id] = dict(status.fields)
 
     def _write_loop(self) -> None:
         while True:
@@ -229,9 +234,16 @@ class Recorder:
                    for key, n in sorted(keys.items())}
         self.writer.add_metadata(DROPPED_METADATA, dropped)
         self.writer.add_metadata(SHM_METADATA, shm_metadata(self.flow.shm, self.shm_by_operator))
+        self.writer.add_metadata(OPERATOR_FIELDS_METADATA, operator_fields_metadata(self.fields_by_operator))
         self.writer.add_metadata(ENDED_METADATA, {k: str(self.written_by_key.get(k, 0)) for k in sorted(self.ended)})
         self.writer.close(missed_per_key=dict(self.gaps.missed))
         self._token.undeclare()
+
+
+def operator_fields_metadata(by_operator: dict[str, dict[str, Any]]) -> dict[str, str]:
+    """The ``OPERATOR_FIELDS_METADATA`` record: ``operator:field`` -> the field's last value as JSON."""
+    return {f"{op}:{name}": json.dumps(value, sort_keys=True)
+            for op, fields in sorted(by_operator.items()) for name, value in sorted(fields.items())}
 
 
 def main(argv: list[str] | None = None) -> int:

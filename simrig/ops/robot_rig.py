@@ -69,6 +69,9 @@ class RobotRig(Operator):
         "clock": Clock,
     }
 
+    _last_refusal = ""
+    """The last refused command's reason (a class default, so subclasses' own setup need not set it)."""
+
     def setup(self, ctx: Context) -> None:
         from dataclasses import replace
 
@@ -103,7 +106,9 @@ class RobotRig(Operator):
         if port == "command":
             target = pose_from_msg(msg.target)
             # A refusal comes back as a safety event, published on the status key with the next tick.
-            self.sim.submit_command(Command.make(sim_ns, target.position_m, target.quat_xyzw, msg.force_n))
+            refusal = self.sim.submit_command(Command.make(sim_ns, target.position_m, target.quat_xyzw, msg.force_n))
+            if refusal is not None:
+                self._last_refusal = f"{refusal.code}: {refusal.reason}"
             return
         steps = (sim_ns - self.sim.sim_time_ns) // self.sim.step_ns
         if steps > 0:
@@ -142,6 +147,11 @@ class RobotRig(Operator):
             header=header(stamp_ns, PROBE_FRAME), mode=str(self.sim.safety_mode),
             in_contact=bool(decision.in_contact) if decision else False, event=event, reason=reason,
         )
+
+    def status_fields(self) -> dict[str, Any]:
+        """Refused commands per reason and the last refusal, for the status block and the recording
+        (the events themselves go out on the status key; these say how many there were)."""
+        return {"refused": self.sim.refusal_counts, "last_refusal": self._last_refusal}
 
     def on_stop(self, ctx: Context) -> None:
         self.sim.close()
