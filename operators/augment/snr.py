@@ -46,22 +46,51 @@ class SnrParams:
     le_downsample: int = 1
 
 
+def bone_box(bone: NDArray[np.bool_], reach_px: int) -> tuple[slice, slice] | None:
+    """The bone's bounding box grown by ``reach_px`` (clipped to the image); None without bone."""
+    rows_with, cols_with = np.flatnonzero(bone.any(axis=1)), np.flatnonzero(bone.any(axis=0))
+    if not rows_with.size:
+        return None
+    rows, cols = bone.shape
+    return (slice(max(0, int(rows_with[0]) - reach_px), min(rows, int(rows_with[-1]) + 1 + reach_px)),
+            slice(max(0, int(cols_with[0]) - reach_px), min(cols, int(cols_with[-1]) + 1 + reach_px)))
+
+
+def bone_weight_in_box(bone: NDArray[np.bool_], margin_px: int) -> tuple[NDArray[np.float32], tuple[slice, slice]]:
+    """The bone label grown by ``margin_px`` and softened over about half that, in [0, 1], computed
+    only in the box where it is not 0: (weight in the box, the box). The box reaches past the bone
+    by the dilation and twice the blur radius, so the blur's mirrored border inside it reads zeros as
+    the whole image's would: the same values as on the whole image, in a fraction of the time."""
+    if margin_px <= 0:
+        return bone.astype(np.float32), (slice(None), slice(None))
+    sigma = max(margin_px / 2.0, 0.5)
+    ksize = round(8.0 * sigma + 1.0) | 1  # what OpenCV picks itself for float32 at this sigma
+    box = bone_box(bone, margin_px + 2 * (ksize // 2) + 1)
+    if box is None:
+        return np.zeros((0, 0), np.float32), (slice(0, 0), slice(0, 0))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+    grown = cv2.dilate(np.ascontiguousarray(bone[box]).view(np.uint8), kernel).astype(np.float32)
+    return np.asarray(cv2.GaussianBlur(grown, (ksize, ksize), sigma), np.float32), box  # stays in [0, 1]
+
+
 def bone_weight(bone: NDArray[np.bool_], margin_px: int) -> NDArray[np.float32]:
     """The bone label grown by ``margin_px`` and softened over about half that, in [0, 1]."""
-    if margin_px <= 0:
-        return bone.astype(np.float32)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
-    grown = cv2.dilate(bone.view(np.uint8), kernel).astype(np.float32)
-    return np.asarray(cv2.GaussianBlur(grown, (0, 0), max(margin_px / 2.0, 0.5)), np.float32)  # stays in [0, 1]
+    weight, box = bone_weight_in_box(bone, margin_px)
+    out = np.zeros(bone.shape, np.float32)
+    out[box] = weight
+    return out
 
 
 def snr_gain(image: Image, bone: NDArray[np.bool_], params: SnrParams) -> NDArray[np.float32]:
-    """1 + LE * (i_b W_b + i_bg (1 - W_b) - 1), computed in place."""
+    """1 + LE * (i_b W_b + i_bg (1 - W_b) - 1), as ((W_b (i_b - i_bg) + (i_bg - 1)) LE) + 1 in float32;
+    outside the bone's box, where W_b = 0, as (i_bg - 1) LE + 1 (the same numbers)."""
     le = local_energy(as_float(image), params.wavelengths_px, params.sigma_on_f, downsample=params.le_downsample)
-    gain = bone_weight(bone, params.bone_margin_px)
-    gain *= np.float32(params.i_b - params.i_bg)
-    gain += np.float32(params.i_bg - 1.0)
-    gain *= le
+    weight, box = bone_weight_in_box(bone, params.bone_margin_px)
+    gain = le * np.float32(params.i_bg - 1.0)
+    weight *= np.float32(params.i_b - params.i_bg)
+    weight += np.float32(params.i_bg - 1.0)
+    weight *= le[box]
+    gain[box] = weight
     gain += np.float32(1.0)
     return gain
 
@@ -75,7 +104,11 @@ def modify_snr(image: Image, mask: Mask, params: SnrParams) -> tuple[Image, Mask
     if params.i_b == 1.0 and params.i_bg == 1.0:
         return image.copy(), None if mask is None else mask.copy()
     out = snr_gain(image, bone, params)
-    out *= as_float(image)
+    np.multiply(out, image, out=out, casting="unsafe")  # float32 = float32 * image, no float copy of it
+    if image.dtype.kind in "ui":  # like(), in place on our own temporary
+        info = np.iinfo(image.dtype)
+        np.clip(np.rint(out, out=out), info.min, info.max, out=out)
+        return out.astype(image.dtype), None if mask is None else mask.copy()
     return like(out, image), None if mask is None else mask.copy()
 
 
