@@ -51,6 +51,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     zygote = Zygote(args.flow) if not args.no_zygote else None  # imports beside the flow check below
     try:
         flow = _load(args)
+        secure = _secure_lab(args, flow)
     except BaseException:
         if zygote is not None:
             zygote.close()
@@ -61,12 +62,35 @@ def cmd_run(args: argparse.Namespace) -> int:
     launcher = Launcher(
         flow, flow_path=args.flow, seed_args=seed_args, record_path=record,
         duration_s=args.duration if args.duration is not None else flow.duration_s,
-        connect=args.connect, grace_s=args.grace, zygote=zygote, view_port=args.view,
+        connect=args.connect, grace_s=args.grace, zygote=zygote, view_port=args.view, secure=secure,
     )
     code = launcher.run()
     if record and Path(record).exists():
         launcher.console.line(f"recording: {record}")
     return code
+
+
+def _secure_lab(args: argparse.Namespace, flow: Any) -> Any:
+    """``--secure DIR``, checked before anything starts (None without it)."""
+    if args.secure is None:
+        return None
+    from sonoflow.protocol import RECORDER_ID
+    from sonoflow.security import LAUNCHER_ID, VIEW_ID, open_lab
+
+    recording = args.record or (flow.record is not None and not args.no_record)
+    identities = [RECORDER_ID] * bool(recording) + [VIEW_ID] * (args.view is not None)
+    return open_lab(args.secure, flow, identities=identities + [LAUNCHER_ID] * bool(args.connect))
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from sonoflow.security import make_lab, parse_consoles
+
+    flow = _load(args)
+    written = make_lab(flow, Path(args.out), consoles=parse_consoles(args.console), hosts=args.host,
+                       listen=args.listen)
+    print(f"wrote {len(written) - 3} certificates, the CA, {written[-2].name} and {written[-1].name} to {args.out} "
+          f"(keep {Path(args.out) / 'ca.key'} private)")
+    return 0
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -331,7 +355,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the flow's summary as JSON (same as --set summary.path=PATH)")
     p.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
                    help="serve every key live to Foxglove on ws://127.0.0.1:PORT (default 8765)")
+    p.add_argument("--secure", metavar="DIR",
+                   help="mutual TLS and default-deny access control with the certificates of `sonoflow certs`")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("certs", help="make a lab CA, a certificate per process and the access policy of a flow")
+    _flow_args(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="where to write them (an existing CA is kept)")
+    p.add_argument("--console", action="append", default=[], metavar="NAME=OP.PORT",
+                   help="an operator console that may publish on these inputs, e.g. console=robot.command")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="a DNS name or address the router is reached at, beside localhost (repeatable)")
+    p.add_argument("--listen", default="tls/0.0.0.0:7447", help="the listener of zenohd.json5 (outside router)")
+    p.set_defaults(func=cmd_certs)
 
     p = sub.add_parser("check", help="validate a flow without running it")
     _flow_args(p)

@@ -28,6 +28,7 @@ import zenoh
 from sonoflow.flow import Flow, OperatorSpec
 from sonoflow.node import TRACEBACK_BEGIN, TRACEBACK_END
 from sonoflow.protocol import RECORDER_ID, Control, Status, alive_key, control_key, status_key
+from sonoflow.security import LAUNCHER_ID, SecureLab
 from sonoflow.transport import free_loopback_endpoint, open_client, open_router
 from sonoflow.zygote import ForkedProcess, Zygote
 
@@ -132,6 +133,7 @@ class Launcher:
         console: Console | None = None,
         zygote: Zygote | None = None,
         view_port: int | None = None,
+        secure: SecureLab | None = None,
     ) -> None:
         self.flow = flow
         self.flow_path = flow_path
@@ -151,6 +153,9 @@ class Launcher:
         self.view_port = view_port
         """Serve the flow's keys to Foxglove on this port (None: no view)."""
         self.view: Child | None = None
+        self.secure = secure
+        """Mutual TLS and access control (sonoflow/security.py): each process connects with its own
+        certificate (None: plain TCP on loopback)."""
         self.seen_tracebacks: set[str] = set()
         self.interrupts = 0
         self.stop_reason = ""
@@ -213,14 +218,20 @@ class Launcher:
         return [out.key for c in self.children.values() if c.outcome == "done" and c.spec is not None
                 for out in c.spec.outputs.values()]
 
-    def _base_argv(self, module: str) -> list[str]:
-        return [sys.executable, "-m", module, self.flow_path, "--connect", self.endpoint,
+    def _base_argv(self, module: str, identity: str) -> list[str]:
+        endpoint = self.secure.client_endpoint(self.endpoint, identity) if self.secure else self.endpoint
+        return [sys.executable, "-m", module, self.flow_path, "--connect", endpoint,
                 "--parent-pid", str(os.getpid()), *self.common_args]
 
     # -- main -------------------------------------------------------------------------------------
     def run(self) -> int:
         self.endpoint = self.connect or free_loopback_endpoint()
-        session = open_client(self.endpoint) if self.connect else open_router(self.endpoint)
+        if self.secure is not None:
+            self.endpoint = self.connect or "tls/" + self.endpoint.split("/", 1)[1]
+            session = (open_client(self.secure.client_endpoint(self.endpoint, LAUNCHER_ID)) if self.connect
+                       else self.secure.open_router(self.endpoint))
+        else:
+            session = open_client(self.endpoint) if self.connect else open_router(self.endpoint)
         ns = self.flow.namespace
         marker = runtime_file(ns)
         marker.parent.mkdir(parents=True, exist_ok=True)
@@ -261,7 +272,7 @@ class Launcher:
         if self.record_path:
             self.recorder = Child(
                 id=RECORDER_ID, spec=None,
-                argv=[*self._base_argv("sonoflow.recorder"), "--out", self.record_path],
+                argv=[*self._base_argv("sonoflow.recorder", RECORDER_ID), "--out", self.record_path],
             )
             self._spawn(self.recorder)  # starts beside the operators; the start signal waits for all
         if self.view_port is not None:
@@ -269,7 +280,7 @@ class Launcher:
         recorder_flag = ["--recorder"] if self.recorder else []
         for spec in self.flow.operators.values():
             child = Child(id=spec.id, spec=spec,
-                          argv=[*self._base_argv("sonoflow.node"), "--operator", spec.id, *recorder_flag])
+                          argv=[*self._base_argv("sonoflow.node", spec.id), "--operator", spec.id, *recorder_flag])
             self.children[spec.id] = child
             self._spawn(child)
         stop_phase = 0
@@ -452,7 +463,7 @@ class Launcher:
         failure is reported but never stops the flow."""
         from sonoflow.view import VIEW_ID, key_args
 
-        argv = [*self._base_argv("sonoflow.view"), "--port", str(port), *key_args(self.flow)]
+        argv = [*self._base_argv("sonoflow.view", VIEW_ID), "--port", str(port), *key_args(self.flow)]
         self.view = Child(id=VIEW_ID, spec=None, argv=argv)
         self.view.proc = subprocess.Popen(
             self.view.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
