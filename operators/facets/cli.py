@@ -1,0 +1,101 @@
+"""``sonoflow dataset facets``, ``sonoflow train facets`` and ``sonoflow evaluate facets``.
+
+Imports stay inside the command functions: every ``sonoflow`` start imports this module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def cmd_dataset_facets(args: argparse.Namespace) -> int:
+    import time
+
+    from operators.facets.dataset import FacetDatasetError, FacetSettings, generate_dataset, quick_settings
+
+    start = time.perf_counter()
+    try:
+        settings = quick_settings() if args.quick else FacetSettings()
+        result = generate_dataset(Path(args.out), args.subjects, args.seed, settings, jobs=args.jobs,
+                                  progress=lambda line: print(line, flush=True))
+    except FacetDatasetError as exc:
+        print(f"error: {exc}")
+        return 2
+    subjects = result["manifest"]["subjects"]
+    print(f"wrote {len(subjects)} subjects, {sum(s['frames'] for s in subjects)} frames "
+          f"({sum(s['facet_frames'] for s in subjects)} facet) to {args.out} in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def cmd_train_facets(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from operators.facets.dataset import FacetDatasetError
+    from operators.facets.train import FacetTrainConfig, quick_config, train_and_save
+
+    try:
+        cfg = quick_config(args.seed) if args.quick else FacetTrainConfig(seed=args.seed)
+        overrides = {k: v for k, v in (("arch", args.arch), ("epochs", args.epochs), ("threads", args.threads))
+                     if v is not None}
+        cfg = replace(cfg, **overrides)
+        meta = train_and_save(Path(args.data), Path(args.out), cfg, progress=lambda line: print(line, flush=True))
+    except FacetDatasetError as exc:
+        print(f"error: {exc}")
+        return 2
+    m = meta["metrics"]
+    print(f"wrote {args.out} ({meta['bytes'] / 1e6:.1f} MB) and its JSON; best epoch {meta['best_epoch']}: "
+          f"validation accuracy {m['val_accuracy']:.3f} (majority class {m['val_majority']:.3f}); "
+          f"{meta['wall_s']:.0f} s")
+    return 0
+
+
+def cmd_evaluate_facets(args: argparse.Namespace) -> int:
+    from operators.facets.dataset import FacetDatasetError
+    from operators.facets.evaluate import evaluate, markdown, write_csv
+    from operators.facets.train import FacetModelError
+
+    try:
+        report = evaluate(Path(args.data), Path(args.weights), split=args.split, threads=args.threads)
+    except (FacetDatasetError, FacetModelError, ValueError) as exc:
+        print(f"error: {exc}")
+        return 2
+    text = markdown(report, command="sonoflow " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["evaluate"] else "")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "facets.md").write_text(text)
+    write_csv(out / "facets.csv", report["results"])
+    print(text)
+    print(f"wrote {out / 'facets.md'} and {out / 'facets.csv'}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubParsersAction]) -> None:
+    del sub
+    d = groups["dataset"].add_parser(
+        "facets", help="simulated Dataset III: paramedian-sagittal sweeps over the facet joints, frames labelled")
+    d.add_argument("--subjects", type=int, default=19, help="subjects (seed: 19), split train/val/test as 12/3/4")
+    d.add_argument("--seed", type=int, default=0, help="dataset seed: subjects SEED*1000 + k (default 0)")
+    d.add_argument("--out", default="datasets/facets", help="dataset directory (default datasets/facets)")
+    d.add_argument("--quick", action="store_true", help="L4-L5 and L3-L4 only, 40 mm sweeps at 6.5 Hz")
+    d.add_argument("--jobs", type=int, default=1, help="worker processes, one subject each (default 1)")
+    d.set_defaults(func=cmd_dataset_facets)
+
+    t = groups["train"].add_parser("facets", help="train the facet frame classifier (seed ch. 6.2.8)")
+    t.add_argument("--data", required=True, help="directory from `sonoflow dataset facets`")
+    t.add_argument("--out", required=True, help="WEIGHTS.pt (metadata beside it as WEIGHTS.json)")
+    t.add_argument("--quick", action="store_true", help="the small CNN for 4 epochs (seconds on one core)")
+    t.add_argument("--arch", choices=["resnet18", "small"], default=None, help="default resnet18 (quick: small)")
+    t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 4)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 1)")
+    t.set_defaults(func=cmd_train_facets)
+
+    e = groups["evaluate"].add_parser("facets", help="facet plane identification on held-out subjects (seed 6.3.3)")
+    e.add_argument("--data", required=True, help="directory from `sonoflow dataset facets`")
+    e.add_argument("--weights", required=True, help="WEIGHTS.pt from `sonoflow train facets`")
+    e.add_argument("--split", default="test", choices=["test", "val", "train"])
+    e.add_argument("--out", default="results/facets", help="directory for facets.md and facets.csv")
+    e.add_argument("--threads", type=int, default=1)
+    e.set_defaults(func=cmd_evaluate_facets)
