@@ -9,7 +9,10 @@ is dropped at the router, so only what arrives tells. Loopback only, multicast s
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -19,6 +22,7 @@ import pytest
 import zenoh
 
 from sonoflow.flow import Flow, load_flow
+from sonoflow.launcher import runtime_file
 from sonoflow.protocol import RECORDER_ID, Control, Status, alive_key, control_key, status_key
 from sonoflow.security import (
     VIEW_ID,
@@ -32,7 +36,7 @@ from sonoflow.security import (
     open_lab,
 )
 from sonoflow.transport import SequencedPublisher, free_loopback_port, open_client, open_router
-from tests.conftest import REPO, payloads_by_key, run_cli
+from tests.conftest import REPO, payloads_by_key, run_cli, sonoflow_cmd
 
 pytestmark = pytest.mark.slow
 
@@ -293,3 +297,103 @@ def test_the_plain_router_still_takes_plain_clients() -> None:
     finally:
         client.close()
         router.close()
+
+
+def test_a_flow_runs_through_an_outside_router_made_from_zenohd_json5(lab: Path, tmp_path: Path) -> None:
+    """Multi-host mode: the router is zenohd's config from ``sonoflow certs``; the launcher joins it
+    as ``_launcher`` with ``--connect``, as every operator does with its own certificate."""
+    endpoint = f"tls/127.0.0.1:{free_loopback_port()}"
+    conf = zenoh.Config.from_file(str(lab / "zenohd.json5"))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))  # loopback instead of every interface
+    router = zenoh.open(conf)
+    try:
+        out = tmp_path / "outside.mcap"
+        result = run_cli("run", FLOW_FILE, "--record", str(out), "--rate", "max", "--secure", str(lab),
+                         "--connect", endpoint, timeout=180)
+    finally:
+        router.close()
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert len(payloads_by_key(out)["secure/us/filtered"]) == 50
+
+
+def _listening_tcp_inodes() -> dict[int, int]:
+    """Socket inode -> port of every listening TCP socket (IPv4 and IPv6) on this machine."""
+    found = {}
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A":  # TCP_LISTEN
+                found[int(fields[9])] = int(fields[1].rsplit(":", 1)[1], 16)
+    return found
+
+
+def _descendants(pid: int) -> set[int]:
+    parents = {}
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            ppid = next(int(line.split()[1]) for line in status.read_text().splitlines() if line.startswith("PPid:"))
+        except (OSError, StopIteration, ValueError):
+            continue
+        parents[int(status.parent.name)] = ppid
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, pp in parents.items() if pp in frontier} - found
+        found |= frontier
+    return found
+
+
+def _listening_ports(pid: int) -> set[int]:
+    listening = _listening_tcp_inodes()
+    ports = set()
+    for fd in Path(f"/proc/{pid}/fd").glob("*"):
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inode = int(target[8:-1])
+            if inode in listening:
+                ports.add(listening[inode])
+    return ports
+
+
+def test_the_router_is_the_only_listener_of_a_secure_flow(lab: Path) -> None:
+    """A peer that tries to connect to an operator directly finds nothing listening: every operator
+    process is a client, and only the launcher's router holds a listening socket."""
+    proc = subprocess.Popen(
+        sonoflow_cmd("run", FLOW_FILE, "--secure", str(lab), "--no-record", "--set", "planner.duration_s=600"),
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        marker = runtime_file("secure")
+        deadline = time.monotonic() + 120
+        while not (marker.exists() and json.loads(marker.read_text())["pid"] == proc.pid):
+            assert time.monotonic() < deadline and proc.poll() is None, "the flow did not start"
+            time.sleep(0.05)
+        endpoint = json.loads(marker.read_text())["endpoint"]
+        assert endpoint.startswith("tls/127.0.0.1:")
+        watcher = open_client(client_endpoint(endpoint, lab, "_launcher"))
+        running: set[str] = set()
+        done = threading.Event()
+
+        def on_status(sample: zenoh.Sample) -> None:
+            status = Status.decode(sample.payload.to_bytes())
+            if status is not None and status.state == "running":
+                running.add(status.id)
+                if running >= {"planner", "robot", "us"}:
+                    done.set()
+
+        try:
+            watcher.declare_subscriber(status_key("secure"), on_status)
+            assert done.wait(120), f"only {sorted(running)} ran"
+            children = _descendants(proc.pid)
+            assert len(children) >= 3
+            assert _listening_ports(proc.pid) == {int(endpoint.rsplit(":", 1)[1])}
+            assert {pid: _listening_ports(pid) for pid in children} == {pid: set() for pid in children}
+        finally:
+            watcher.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode in (0, 1), err[-3000:]
