@@ -9,15 +9,26 @@ filled. Columns with no bone get no displacement; the step at a bone's lateral e
 a half-Gaussian (sigma 50 px in the seed authors' code), the Gaussian term standing for the lateral
 deformation.
 
-The warp is computed as a backward map (each output pixel reads its source), exactly: the bone that
-sat at row ``y_b`` lands at ``y_b - d``; output rows above it read the compressed tissue linearly
-(source row = y' * y_b / (y_b - d)); rows at and below read ``y' + d``. Bottom rows read past the
-image and repeat its last row (shadow under bone); the mask gets no bone there.
+The image is warped with a backward map (each output pixel reads its source), exactly: the bone
+that sat at row ``y_b`` lands at ``y_b - d``; output rows above it read the compressed tissue
+linearly (source row = y' * y_b / (y_b - d)); rows at and below read ``y' + d``. Bottom rows read
+past the image and repeat its last row (shadow under bone).
+
+The mask is moved by the same field, mapped forward: every labelled pixel lies at or below its
+column's bone top (the bone *is* the label), where the field is the constant ``d``, so each label row
+goes to row ``r - round(d)`` (half up), and no bone remains in the bottom rows. A backward
+nearest-neighbour warp instead rounds each output row's source ``y' + d`` on its own: at a half-pixel
+``d`` OpenCV rounds the ties half to even, reads every other source row twice and drops the others
+(a 1-pixel label kept 14 of 28 pixels at d = 3.5 on a 64-row frame), and near the knee, where the
+tissue is compressed up to 5x, it can step over the top label row. Moving rows whole keeps thin
+labels and their thickness at any ``d``, within half a pixel of the image's (bilinear) bone.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -101,8 +112,17 @@ def source_offset(bone: NDArray[np.bool_], d_probe_px: float, edge_sigma_px: flo
     return np.where(has[None, :], field, blended).astype(np.float32)
 
 
+def shift_mask_up(mask: NDArray[Any], d_px: float) -> NDArray[Any]:
+    """The mask moved up by ``d_px`` rounded half up, whole rows, zeros entering at the bottom."""
+    shift = math.floor(d_px + 0.5)
+    out = np.zeros_like(mask)
+    if shift < mask.shape[0]:
+        out[: mask.shape[0] - shift] = mask[shift:]
+    return out
+
+
 def deform(image: Image, mask: Mask, params: DeformationParams) -> tuple[Image, Mask]:
-    """Image and mask warped with the same field (image bilinear, mask nearest)."""
+    """Image and mask moved by the same field (image bilinear backward map, mask rows forward)."""
     check_image(image)
     check_mask(image, mask)
     bone = bone_of(mask, "deformation")
@@ -117,14 +137,7 @@ def deform(image: Image, mask: Mask, params: DeformationParams) -> tuple[Image, 
     warped = cv2.remap(as_float(image), map_x, map_y, cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE)
     assert mask is not None  # bone_of checked it
-    # nearest = the map rounded half to even (np.rint); rows read past the bottom get no bone
-    native = mask.dtype in (np.uint8, np.uint16, np.int16, np.float32)
-    src = mask if native else (mask > 0).astype(np.uint8)
-    out_mask = cv2.remap(src, map_x, map_y, cv2.INTER_NEAREST,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    if not native:
-        out_mask = np.where(out_mask > 0, mask.max(), np.zeros((), mask.dtype)).astype(mask.dtype)
-    return like(warped, image), out_mask
+    return like(warped, image), shift_mask_up(mask, effective_d_probe_px(bone, params.d_probe_px, params.max_strain))
 
 
 @register

@@ -104,6 +104,41 @@ def test_deformation_fractional_d_keeps_mask_and_image_aligned() -> None:
     assert (bright & labelled).sum() >= 0.6 * labelled.sum()  # the label sits on the warped bone echo
 
 
+def thin_label_frame(top: int, thick: int, rows: int = 64, cols: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """A bone label ``thick`` rows deep from row ``top`` over columns 6-33 (stepping down by one row
+    every 7 columns), bright in the image over speckle."""
+    rng = np.random.default_rng(top * 10 + thick)
+    image = rng.integers(20, 120, (rows, cols)).astype(np.uint8)
+    mask = np.zeros((rows, cols), np.uint8)
+    for x in range(6, 34):
+        y = top + (x - 6) // 7
+        mask[y:y + thick, x] = 255
+        image[y:y + thick, x] = 250
+    return image, mask
+
+
+@pytest.mark.parametrize("thick", [1, 2])
+def test_deformation_keeps_thin_labels_at_any_fractional_d(thick: int) -> None:
+    """At 64 rows the bone label is 1-2 pixels thick; it must survive every sub-pixel d (a backward
+    nearest warp kept 14 of 28 pixels at d = 3.5 and lost whole lines next to a compressed knee)."""
+    sweep = [(30, 3.5)] + [(top, float(d)) for top in (8, 20, 30)
+                           for d in np.arange(0.1, 0.8 * top, 0.35)]  # fractions 0.1-0.95, strain to 0.8
+    for top, d in sweep:
+        image, mask = thin_label_frame(top, thick)
+        out, out_mask = deform(image, mask, DeformationParams(d_probe_px=d, edge_sigma_px=6.0))
+        kept = np.count_nonzero(out_mask)
+        assert kept >= 0.9 * np.count_nonzero(mask), (top, d, kept)
+        assert kept == np.count_nonzero(mask), (top, d)  # moved whole: none lost, none made
+        for x in range(6, 34):  # each label row moved by d within half a pixel, the rows still adjacent
+            src, dst = np.flatnonzero(mask[:, x]), np.flatnonzero(out_mask[:, x])
+            assert dst.size == src.size and np.all(np.abs(dst - (src - d)) <= 0.5), (top, d, x)
+        # the premise of moving label rows whole: the image's field is the constant d where they land
+        offset = source_offset(mask > 0, d, 6.0)
+        at_or_below_knee = np.arange(image.shape[0])[:, None] >= (bone_top_rows(mask > 0) - d)[None, :]
+        assert np.all(offset[at_or_below_knee & mask.any(axis=0)[None, :]] == np.float32(d)), (top, d)
+        assert out.shape == image.shape and out.dtype == image.dtype
+
+
 def test_deformation_zero_is_identity_and_far_columns_stay() -> None:
     image, mask = phantom(cols=400, bone_cols=(30, 90))
     out, out_mask = deform(image, mask, DeformationParams(d_probe_px=0.0))

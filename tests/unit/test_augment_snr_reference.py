@@ -88,7 +88,8 @@ def fixed_frame(rows: int = 256, cols: int = 256, seed: int = 11) -> tuple[np.nd
 
 @pytest.mark.parametrize(("shape", "wavelengths"), [((256, 256), (15.0,)), ((200, 173), (15.0,)),
                                                     ((97, 61), (8.0, 15.0)), ((5, 9), (4.0,)), ((64, 32), (3.75,))])
-def test_local_energy_matches_the_three_irfft2_reference(shape: tuple[int, int], wavelengths: tuple[float, ...]) -> None:
+def test_local_energy_matches_the_three_irfft2_reference(shape: tuple[int, int],
+                                                         wavelengths: tuple[float, ...]) -> None:
     image, _ = fixed_frame(*shape)
     ref = reference_local_energy(image.astype(np.float32), wavelengths)
     for backend in ("scipy", "numpy"):
