@@ -325,7 +325,15 @@ def cmd_view(args: argparse.Namespace) -> int:
 def cmd_compose(args: argparse.Namespace) -> int:
     from sonoflow.compose import compose_yaml
 
-    text = compose_yaml(_load(args), args.flow)
+    flow = _load(args)
+    if args.secure:
+        from sonoflow.compose import ROUTER_SERVICE
+        from sonoflow.protocol import RECORDER_ID
+        from sonoflow.security import check_router_names, open_lab
+
+        lab = open_lab(args.secure, flow, identities=[RECORDER_ID] if flow.record else [])
+        check_router_names(lab.dir, [ROUTER_SERVICE])
+    text = compose_yaml(flow, args.flow, secure=args.secure)
     if args.out:
         Path(args.out).write_text(text)
         print(f"wrote {args.out}")
@@ -429,6 +437,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compose", help="write a compose file for the flow")
     _flow_args(p)
     p.add_argument("--out", metavar="PATH")
+    p.add_argument("--secure", metavar="DIR", help="mutual TLS and access control with the certificates of "
+                   "`sonoflow certs FLOW --out DIR --host zenoh` (DIR relative to the compose file)")
     p.set_defaults(func=cmd_compose)
 
     for entry in importlib.metadata.entry_points(group="sonoflow.commands"):

@@ -342,22 +342,24 @@ def make_lab(flow: Flow, out: Path, *, consoles: Mapping[str, Sequence[str]] | N
 
 # -- using a lab directory --------------------------------------------------------------------------
 def _check_dir_path(out: Path) -> None:
-    if _PATH_UNSAFE.search(str(out.resolve())):
+    if _PATH_UNSAFE.search(str(out.resolve() if not out.is_absolute() else out)):
         raise SecurityError(f"{out}: a certificate directory path may not contain '#', ';' or '=' "
                             "(it travels inside Zenoh endpoint strings)")
 
 
-def router_tls(out: Path) -> dict[str, Any]:
-    d = out.resolve()
+def router_tls(out: Path | str) -> dict[str, Any]:
+    """The router's TLS settings; ``out`` as a string is taken as it is (a path inside a container)."""
+    d = Path(out).resolve() if isinstance(out, Path) else Path(out)
     return {"root_ca_certificate": str(d / CA_FILE), "listen_certificate": str(d / f"{ROUTER_NAME}.pem"),
             "listen_private_key": str(d / f"{ROUTER_NAME}.key"), "enable_mtls": True,
             "close_link_on_expiration": True}
 
 
-def client_endpoint(endpoint: str, out: Path, identity: str) -> str:
+def client_endpoint(endpoint: str, out: Path | str, identity: str) -> str:
     """``endpoint`` (``tls/host:port``) with the CA and ``identity``'s certificate and key attached,
-    as Zenoh reads per-endpoint TLS settings."""
-    d = out.resolve()
+    as Zenoh reads per-endpoint TLS settings. ``out`` as a string is taken as it is (a path inside
+    a container); a Path is resolved here."""
+    d = Path(out).resolve() if isinstance(out, Path) else Path(out)
     _check_dir_path(d)
     if not endpoint.startswith("tls/"):
         raise SecurityError(f"{endpoint}: a secure flow connects over tls/, not {endpoint.split('/', 1)[0]}/")
@@ -515,6 +517,26 @@ def open_lab(out: Path | str, flow: Flow, *, identities: Iterable[str] = ()) -> 
                                 f"regenerate it with `sonoflow certs FLOW --out {out}`")
         check_certificate(out, name, ca_cert)
     return SecureLab(dir=out, acl=acl)
+
+
+def check_router_names(out: Path, names: Sequence[str]) -> None:
+    """The router's certificate is valid for each of ``names`` (a client verifies the name it dials)."""
+    x509 = _crypto()
+    path = out / f"{ROUTER_NAME}.pem"
+    try:
+        cert = x509.load_pem_x509_certificate(path.read_bytes())
+    except OSError as exc:
+        raise SecurityError(f"{path}: cannot read the router's certificate: {exc.strerror}") from exc
+    try:
+        alt = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        alt = x509.SubjectAlternativeName([])
+    known = {str(n) for n in alt.get_values_for_type(x509.DNSName)}
+    known |= {str(a) for a in alt.get_values_for_type(x509.IPAddress)}
+    missing = [n for n in names if n not in known]
+    if missing:
+        raise SecurityError(f"{path}: not valid for {', '.join(missing)} (it names {', '.join(sorted(known))}); "
+                            f"issue it again with `sonoflow certs FLOW --out {out} --host {missing[0]}`")
 
 
 def parse_consoles(items: Sequence[str]) -> dict[str, list[str]]:

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from sonoflow.compose import compose_yaml
 from sonoflow.flow import Flow, load_flow
 from sonoflow.launcher import runtime_file
 from sonoflow.protocol import RECORDER_ID, Control, Status, alive_key, control_key, status_key
@@ -397,3 +398,48 @@ def test_the_router_is_the_only_listener_of_a_secure_flow(lab: Path) -> None:
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     assert proc.returncode in (0, 1), err[-3000:]
+
+
+def test_secure_compose_services_run_a_flow_behind_the_barrier(lab: Path, tmp_path: Path) -> None:
+    """What the services of ``sonoflow compose --secure`` do, as plain processes against a router made
+    from zenohd.json5: each with its own certificate, started behind the liveliness barrier."""
+    endpoint = f"tls/127.0.0.1:{free_loopback_port()}"
+    conf = zenoh.Config.from_file(str(lab / "zenohd.json5"))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    router = zenoh.open(conf)
+    flow = load_flow(REPO / FLOW_FILE)
+    rec = tmp_path / "compose.mcap"
+    text = compose_yaml(flow, FLOW_FILE, secure="lab", mount=str(lab))
+    assert "ca.key" not in text  # no container gets the CA's key
+    procs = []
+    try:
+        for line in text.splitlines():
+            if not line.strip().startswith("command: [\"python\""):
+                continue
+            argv = json.loads(line.split("command: ", 1)[1])
+            argv = [a.replace("tls/zenoh:7447", endpoint).replace("recordings/secure-rig.mcap", str(rec))
+                    for a in argv]
+            procs.append(subprocess.Popen([sonoflow_cmd()[0], *argv[1:]], cwd=REPO,
+                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+        recorder, *operators = procs
+        for p in operators:
+            out, _ = p.communicate(timeout=120)
+            assert p.returncode == 0, out
+        time.sleep(0.5)
+        recorder.send_signal(signal.SIGTERM)
+        out, _ = recorder.communicate(timeout=30)
+        assert recorder.returncode == 0, out
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        router.close()
+    counts = {k: len(v) for k, v in payloads_by_key(rec).items()}
+    assert counts["secure/us/filtered"] == 50
+
+
+def test_compose_secure_needs_a_router_certificate_for_the_router_service(lab: Path) -> None:
+    result = run_cli("compose", FLOW_FILE, "--secure", str(lab), timeout=120)
+    assert result.returncode == 2
+    assert "router.pem: not valid for zenoh" in result.stderr and "--host zenoh" in result.stderr
