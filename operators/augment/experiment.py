@@ -154,10 +154,12 @@ WORK_ROWS = 256
 @dataclass(frozen=True)
 class ComposeAugmenter:
     """One of our pipelines, applied at ``factor`` times the training size (image bilinear, mask
-    nearest) and shrunk back with :func:`resize_pair`. Why: at 64 or 96 rows the bone label is one
-    pixel thick, and the deformation's nearest-neighbour mask warp drops such a line where the
-    displacement is near a half pixel (measured: 17 of 28 label pixels lost at d = 3.5 px on a 64-row
-    frame); at 4x the label is 4 pixels thick and survives, as at the emulator's resolution."""
+    nearest) and shrunk back with :func:`resize_pair`. Why: the physics transforms' pixel parameters
+    are Table 7.1's for a 512-row frame, scaled to the rows they run on; at 64 rows the log-Gabor
+    wavelength of SNR would be 1.9 px, clamped to the 2 px Nyquist floor (a different filter), and
+    its bone margin 1 px; at 4x (256 rows) they are 7.5 px and 2 px, as at the emulator's resolution.
+    (It used to be needed for the deformation's mask too, which dropped 1-pixel labels near half-pixel
+    displacements; that warp now moves label rows whole and keeps them at any size.)"""
 
     compose: Compose
     factor: int = 1

@@ -79,17 +79,20 @@ def _filters(rows: int, cols: int, wavelengths_px: tuple[float, ...], sigma_on_f
     return stack
 
 
-def _symmetric_pad(image: NDArray[np.float32], top: int, bottom: int, left: int, right: int) -> NDArray[np.float32]:
-    """``np.pad(mode="symmetric")``; OpenCV's BORDER_REFLECT (the same "cba|abc") where the margins
-    are smaller than the image, about 5x faster."""
+_CV_PADDABLE = (np.uint8, np.uint16, np.int16, np.float32, np.float64)
+
+
+def _symmetric_pad(image: NDArray[Any], top: int, bottom: int, left: int, right: int) -> NDArray[np.float32]:
+    """``np.pad(mode="symmetric")`` as float32; OpenCV's BORDER_REFLECT (the same "cba|abc") in the
+    image's own dtype where the margins are smaller than the image, about 5x faster."""
     rows, cols = image.shape
-    if max(top, bottom) < rows and max(left, right) < cols:
-        return np.asarray(cv2.copyMakeBorder(np.ascontiguousarray(image), top, bottom, left, right,
-                                             cv2.BORDER_REFLECT), np.float32)
-    return np.pad(image, ((top, bottom), (left, right)), mode="symmetric")
+    if max(top, bottom) < rows and max(left, right) < cols and image.dtype in _CV_PADDABLE:
+        padded = cv2.copyMakeBorder(np.ascontiguousarray(image), top, bottom, left, right, cv2.BORDER_REFLECT)
+        return np.asarray(padded).astype(np.float32, copy=False)
+    return np.pad(image.astype(np.float32, copy=False), ((top, bottom), (left, right)), mode="symmetric")
 
 
-def _components(image: NDArray[np.floating], wavelengths_px: tuple[float, ...], sigma_on_f: float,
+def _components(image: NDArray[Any], wavelengths_px: tuple[float, ...], sigma_on_f: float,
                 backend: FftBackend) -> tuple[NDArray[np.float32], slice]:
     """(3 * scales, rows, padded cols) float32 (f_e, f_o1, f_o2 per scale) and the slice of the
     image's columns in the last axis."""
@@ -109,7 +112,7 @@ def _components(image: NDArray[np.floating], wavelengths_px: tuple[float, ...], 
     pad = math.ceil(0.8 * max(wavelengths_px))  # 12 px at 15: 256 -> 280, a fast size
     prow, pcol = smooth_length(rows + 2 * pad), smooth_length(cols + 2 * pad)
     top, left = (prow - rows) // 2, (pcol - cols) // 2
-    padded = _symmetric_pad(image.astype(np.float32, copy=False), top, prow - rows - top, left, pcol - cols - left)
+    padded = _symmetric_pad(image, top, prow - rows - top, left, pcol - cols - left)
     filtered = rfft2(padded)[None] * _filters(prow, pcol, tuple(float(w) for w in wavelengths_px), float(sigma_on_f))
     # irfft2 as its two passes: columns (all of them), then only the image's rows
     along_rows = ifft(filtered, axis=1)[:, top:top + rows]

@@ -14,6 +14,7 @@ i_b < i_bg lowers it. Table 7.1 draws both from 0.7-1.4.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -24,7 +25,6 @@ from operators.augment.base import (
     Image,
     Mask,
     Transform,
-    as_float,
     bone_of,
     check_image,
     check_mask,
@@ -48,12 +48,17 @@ class SnrParams:
 
 def bone_box(bone: NDArray[np.bool_], reach_px: int) -> tuple[slice, slice] | None:
     """The bone's bounding box grown by ``reach_px`` (clipped to the image); None without bone."""
-    rows_with, cols_with = np.flatnonzero(bone.any(axis=1)), np.flatnonzero(bone.any(axis=0))
-    if not rows_with.size:
+    x, y, width, height = cv2.boundingRect(np.ascontiguousarray(bone).view(np.uint8))
+    if width == 0:
         return None
     rows, cols = bone.shape
-    return (slice(max(0, int(rows_with[0]) - reach_px), min(rows, int(rows_with[-1]) + 1 + reach_px)),
-            slice(max(0, int(cols_with[0]) - reach_px), min(cols, int(cols_with[-1]) + 1 + reach_px)))
+    return (slice(max(0, y - reach_px), min(rows, y + height + reach_px)),
+            slice(max(0, x - reach_px), min(cols, x + width + reach_px)))
+
+
+@lru_cache(maxsize=16)
+def _disc(radius_px: int) -> NDArray[np.uint8]:
+    return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1)))
 
 
 def bone_weight_in_box(bone: NDArray[np.bool_], margin_px: int) -> tuple[NDArray[np.float32], tuple[slice, slice]]:
@@ -68,8 +73,7 @@ def bone_weight_in_box(bone: NDArray[np.bool_], margin_px: int) -> tuple[NDArray
     box = bone_box(bone, margin_px + 2 * (ksize // 2) + 1)
     if box is None:
         return np.zeros((0, 0), np.float32), (slice(0, 0), slice(0, 0))
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
-    grown = cv2.dilate(np.ascontiguousarray(bone[box]).view(np.uint8), kernel).astype(np.float32)
+    grown = cv2.dilate(np.ascontiguousarray(bone[box]).view(np.uint8), _disc(margin_px)).astype(np.float32)
     return np.asarray(cv2.GaussianBlur(grown, (ksize, ksize), sigma), np.float32), box  # stays in [0, 1]
 
 
@@ -84,7 +88,7 @@ def bone_weight(bone: NDArray[np.bool_], margin_px: int) -> NDArray[np.float32]:
 def snr_gain(image: Image, bone: NDArray[np.bool_], params: SnrParams) -> NDArray[np.float32]:
     """1 + LE * (i_b W_b + i_bg (1 - W_b) - 1), as ((W_b (i_b - i_bg) + (i_bg - 1)) LE) + 1 in float32;
     outside the bone's box, where W_b = 0, as (i_bg - 1) LE + 1 (the same numbers)."""
-    le = local_energy(as_float(image), params.wavelengths_px, params.sigma_on_f, downsample=params.le_downsample)
+    le = local_energy(image, params.wavelengths_px, params.sigma_on_f, downsample=params.le_downsample)
     weight, box = bone_weight_in_box(bone, params.bone_margin_px)
     gain = le * np.float32(params.i_bg - 1.0)
     weight *= np.float32(params.i_b - params.i_bg)
