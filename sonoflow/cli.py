@@ -168,6 +168,11 @@ def _session_for(key: str, connect: str | None) -> Any:
                 f"no running flow with namespace {namespace!r} found ({marker}); start one or pass --connect"
             )
         connect = running["endpoint"]
+        if connect.startswith("tls/"):
+            raise SonoflowError(
+                f"flow {namespace!r} runs with --secure: pass --connect '{connect}#root_ca_certificate_file=...' "
+                "with a console's certificate (docs/security.md)"
+            )
     return open_client(connect)
 
 

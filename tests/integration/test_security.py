@@ -24,6 +24,8 @@ import zenoh
 from sonoflow.compose import compose_yaml
 from sonoflow.flow import Flow, load_flow
 from sonoflow.launcher import runtime_file
+from sonoflow.mcapio import read_recording
+from sonoflow.messages import decode
 from sonoflow.protocol import RECORDER_ID, Control, Status, alive_key, control_key, status_key
 from sonoflow.security import (
     VIEW_ID,
@@ -392,6 +394,8 @@ def test_the_router_is_the_only_listener_of_a_secure_flow(lab: Path) -> None:
             assert len(children) >= 3
             assert _listening_ports(proc.pid) == {int(endpoint.rsplit(":", 1)[1])}
             assert {pid: _listening_ports(pid) for pid in children} == {pid: set() for pid in children}
+            echo = run_cli("echo", "secure/robot/filtered", "--count", "1", "--timeout", "5", timeout=60)
+            assert echo.returncode == 2 and "runs with --secure: pass --connect" in echo.stderr
         finally:
             watcher.close()
     finally:
@@ -443,3 +447,24 @@ def test_compose_secure_needs_a_router_certificate_for_the_router_service(lab: P
     result = run_cli("compose", FLOW_FILE, "--secure", str(lab), timeout=120)
     assert result.returncode == 2
     assert "router.pem: not valid for zenoh" in result.stderr and "--host zenoh" in result.stderr
+
+
+def test_restarts_re_send_through_the_policy(tmp_path: Path) -> None:
+    """Sim time: a restarted consumer asks its producer to re-send what its predecessor had not
+    handled (``@ack``, ``@resend``); under the policy it gets it, so no input is skipped. (Where the
+    re-send starts depends on which acknowledgements left before the crash, with or without
+    security, so the bytes are compared with the stamps, not with another run.)"""
+    flow_file = "tests/flows/fault-restart.yaml"
+    lab = tmp_path / "lab"
+    make_lab(load_flow(REPO / flow_file), lab)
+    rec = tmp_path / "secure.mcap"
+    result = run_cli("run", flow_file, "--record", str(rec), "--secure", str(lab), timeout=180)
+    assert result.returncode == 1, result.stderr[-3000:]  # the policy is exhausted, as configured
+    assert "[faulty] restarting (restart 2 of 2)" in result.stderr
+    passed = list(read_recording(rec).messages(keys=["faults/faulty/signal"]))
+    assert [m.sequence for m in passed] == list(range(1, 11)) * 3
+    stamps_ms = [round(decode(m.payload, "sonoflow_msgs/msg/Sample").header.stamp.nanosec / 1e6) for m in passed]
+    assert stamps_ms[:10] == list(range(0, 100, 10))
+    for first in (10, 20):  # each instance starts at or before the message its predecessor died on
+        assert stamps_ms[first] <= stamps_ms[first - 1] + 10
+        assert stamps_ms[first:first + 10] == list(range(stamps_ms[first], stamps_ms[first] + 100, 10))
