@@ -13,11 +13,11 @@ from pathlib import Path
 def cmd_dataset_facets(args: argparse.Namespace) -> int:
     import time
 
-    from operators.facets.dataset import FacetDatasetError, FacetSettings, generate_dataset, quick_settings
+    from operators.facets.dataset import PROFILES, FacetDatasetError, generate_dataset
 
     start = time.perf_counter()
     try:
-        settings = quick_settings() if args.quick else FacetSettings()
+        settings = PROFILES["quick" if args.quick else args.profile]()
         result = generate_dataset(Path(args.out), args.subjects, args.seed, settings, jobs=args.jobs,
                                   progress=lambda line: print(line, flush=True))
     except FacetDatasetError as exc:
@@ -78,16 +78,21 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     d.add_argument("--subjects", type=int, default=19, help="subjects (seed: 19), split train/val/test as 12/3/4")
     d.add_argument("--seed", type=int, default=0, help="dataset seed: subjects SEED*1000 + k (default 0)")
     d.add_argument("--out", default="datasets/facets", help="dataset directory (default datasets/facets)")
-    d.add_argument("--quick", action="store_true", help="L4-L5 and L3-L4 only, 40 mm sweeps at 6.5 Hz")
+    d.add_argument("--quick", action="store_true", help="same as --profile quick")
+    d.add_argument("--profile", choices=["quick", "medium", "full"], default="full",
+                   help="full: 5 joints x 2 sides, 50 mm sweeps at 13 Hz, 128 scanlines x 256 samples; medium: "
+                        "the same joints and sweeps at 6.5 Hz with 64 x 128; quick: L4-L5 and L3-L4, 40 mm, 6.5 Hz, "
+                        "64 x 128")
     d.add_argument("--jobs", type=int, default=1, help="worker processes, one subject each (default 1)")
     d.set_defaults(func=cmd_dataset_facets)
 
     t = groups["train"].add_parser("facets", help="train the facet frame classifier (seed ch. 6.2.8)")
     t.add_argument("--data", required=True, help="directory from `sonoflow dataset facets`")
     t.add_argument("--out", required=True, help="WEIGHTS.pt (metadata beside it as WEIGHTS.json)")
-    t.add_argument("--quick", action="store_true", help="the small CNN for 4 epochs (seconds on one core)")
+    t.add_argument("--quick", action="store_true",
+                   help="the small CNN for 6 epochs at lr 0.002 (about a minute on one core)")
     t.add_argument("--arch", choices=["resnet18", "small"], default=None, help="default resnet18 (quick: small)")
-    t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 4)")
+    t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 6)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 1)")
     t.set_defaults(func=cmd_train_facets)

@@ -112,6 +112,16 @@ def quick_settings() -> FacetSettings:
     return FacetSettings(frame_hz=6.5, sweep_length_m=0.040, joints=("L4-L5", "L3-L4"), n_lines=64, n_samples=128)
 
 
+def medium_settings() -> FacetSettings:
+    """All five joints and 50 mm sweeps as the full profile, rendered and sampled as the quick one
+    (64 scanlines, 6.5 Hz): about 660 frames, 20 s per subject; 19 subjects give the seed's 40 test joints."""
+    return replace(quick_settings(), sweep_length_m=0.050, joints=JOINTS)
+
+
+PROFILES: dict[str, Callable[[], FacetSettings]] = {"quick": quick_settings, "medium": medium_settings,
+                                                     "full": FacetSettings}
+
+
 # --------------------------------------------------------------------------- ground truth
 
 

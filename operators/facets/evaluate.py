@@ -85,6 +85,23 @@ def prior_result(sweep: FacetSweep, subject: int, bmi: float) -> JointResult:
     return _result(sweep.frame_pose[k], np.asarray(sweep.info["joint_m"]), sweep, subject, bmi, METHODS[1])
 
 
+def roc_auc(labels: np.ndarray, score: np.ndarray) -> float:
+    """Area under the ROC curve (ties counted half): 0.5 is chance, whatever the class balance."""
+    y = np.asarray(labels).astype(bool)
+    s = np.asarray(score, dtype=np.float64)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    order = np.argsort(s, kind="mergesort")
+    ranks = np.empty(len(s))
+    sorted_s = s[order]
+    # average ranks over ties
+    _, start, counts = np.unique(sorted_s, return_index=True, return_counts=True)
+    for a, c in zip(start, counts, strict=True):
+        ranks[order[a:a + c]] = a + 0.5 * (c - 1)
+    return float((ranks[y].sum() - n_pos * (n_pos - 1) / 2) / (n_pos * n_neg))
+
+
 def summarise(results: Sequence[JointResult]) -> dict[str, Any]:
     err = np.array([r.error_mm for r in results], dtype=np.float64)
     found = np.isfinite(err)
@@ -128,6 +145,7 @@ def evaluate(root: Path, weights: Path, *, split: str = "test", progress: Callab
             results.append(score_sweep(sweep, sweep.frame_label.astype(np.float64), subject.seed, bmi, METHODS[2]))
         say(f"subject {subject.seed} (BMI {bmi:.1f}): {len(subject.sweeps)} sweeps")
     frame_scores = scores(np.concatenate(labels), np.concatenate(probs))
+    frame_scores["auc"] = roc_auc(np.concatenate(labels), np.concatenate(probs))
     return {"results": results, "frames": frame_scores, "weights": str(weights), "arch": meta["arch"],
             "data": str(root), "split": split, "cpu": cpu_model(), "wall_s": time.perf_counter() - start}
 
@@ -145,8 +163,8 @@ def markdown(report: dict[str, Any], command: str = "") -> str:
         lines += [f"Command: `{command}`", ""]
     lines += [f"Weights {report['weights']} ({report['arch']}), data {report['data']}; {report['cpu']}; "
               f"{report['wall_s']:.0f} s.", "",
-              f"Frames: accuracy {f['accuracy']:.3f} on {f['frames']} frames (majority class {f['majority']:.3f}; "
-              f"confusion [[TN, FP], [FN, TP]] {f['confusion']}).", "",
+              f"Frames: accuracy {f['accuracy']:.3f} on {f['frames']} frames (majority class {f['majority']:.3f}), "
+              f"ROC AUC {_fmt(f['auc'], 3)} (chance 0.5); confusion [[TN, FP], [FN, TP]] {f['confusion']}.", "",
               "| method | BMI group | joints | within 5 mm | no plane | mean (mm) | within: mean +- sd (mm) | "
               "rest: mean (mm) |", "|---|---|---|---|---|---|---|---|"]
     for method in METHODS:

@@ -64,7 +64,9 @@ class FacetTrainConfig:
 
 
 def quick_config(seed: int = 0) -> FacetTrainConfig:
-    return FacetTrainConfig(arch="small", epochs=4, seed=seed)
+    """The small CNN for 6 epochs at 0.002 (a network from scratch on a few hundred frames needs a
+    larger step than the seed's ResNet18), decaying to 0.0002 after 5 as the seed's schedule."""
+    return FacetTrainConfig(arch="small", epochs=6, lr=2e-3, seed=seed)
 
 
 def build_facet_network(arch: str, size: int) -> Any:

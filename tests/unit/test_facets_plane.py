@@ -107,3 +107,16 @@ def test_bmi_groups() -> None:
                                                                              ">=30"]
     with pytest.raises(ValueError, match="not a BMI"):
         bmi_group(float("nan"))
+
+
+def test_roc_auc_against_pairs() -> None:
+    from operators.facets.evaluate import roc_auc
+
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 2, 40)
+    score = np.round(rng.random(40) + 0.3 * labels, 1)  # ties on purpose
+    pos, neg = score[labels == 1], score[labels == 0]
+    pairs = np.mean([(p > n) + 0.5 * (p == n) for p in pos for n in neg])
+    assert roc_auc(labels, score) == pytest.approx(pairs)
+    assert roc_auc(np.array([1, 1, 0]), np.array([0.9, 0.8, 0.1])) == 1.0
+    assert math.isnan(roc_auc(np.zeros(3), np.ones(3)))

@@ -1,0 +1,114 @@
+"""Quick dataset -> train -> evaluate through the commands: the classifier must beat chance on the
+held-out subjects' frames, and the report must hold every method; bad weights and data are refused."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sonoflow.cli import main as sonoflow_main
+
+pytestmark = pytest.mark.slow  # renders ~1,700 frames and trains a CNN for about a minute
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    root = tmp_path_factory.mktemp("facets-rt")
+    data, weights, results = root / "data", root / "w" / "facets.pt", root / "results"
+    assert sonoflow_main(["dataset", "facets", "--subjects", "8", "--seed", "3", "--out", str(data), "--quick"]) == 0
+    assert sonoflow_main(["train", "facets", "--data", str(data), "--out", str(weights), "--quick"]) == 0
+    assert sonoflow_main(["evaluate", "facets", "--data", str(data), "--weights", str(weights),
+                          "--out", str(results)]) == 0
+    return data, weights, results
+
+
+def test_classifier_beats_chance_on_held_out_frames(trained: tuple[Path, Path, Path]) -> None:
+    from operators.facets.dataset import load_frames
+    from operators.facets.evaluate import roc_auc
+    from operators.facets.train import load_facet_model
+    from operators.levels.classifier import predict
+
+    data, weights, _ = trained
+    model, meta = load_facet_model(weights)
+    test = load_frames(data, "test")
+    assert not set(test.subjects.tolist()) & set(meta["data"]["train_subjects"] + meta["data"]["val_subjects"])
+    p = predict(model, test.frames, size=int(meta["input_size"]))
+    assert roc_auc(test.labels, p) > 0.6
+    # and facet frames score higher on average than the rest
+    assert p[test.labels == 1].mean() > p[test.labels == 0].mean()
+
+
+def test_weights_metadata_names_seed_data_and_metrics(trained: tuple[Path, Path, Path]) -> None:
+    from operators.facets.dataset import manifest_sha256
+
+    data, weights, _ = trained
+    meta = json.loads(weights.with_suffix(".json").read_text())
+    assert meta["task"] == "facet-frame" and meta["arch"] == "small" and meta["seed"] == 0
+    assert meta["data"]["manifest_sha256"] == manifest_sha256(data)
+    assert meta["data"]["dataset_seed"] == 3
+    assert len(meta["history"]) == 6 and [h["lr"] for h in meta["history"]][4:] == pytest.approx([2e-3, 2e-4])
+    assert 0 <= meta["metrics"]["val_accuracy"] <= 1
+
+
+def test_report_has_every_method_per_joint(trained: tuple[Path, Path, Path]) -> None:
+    _, _, results = trained
+    text = (results / "facets.md").read_text()
+    for method in ("classifier", "prior (no image)", "label ceiling"):
+        assert f"| {method} | all |" in text
+    assert "37/40" in text
+    with (results / "facets.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert {r["method"] for r in rows} == {"classifier", "prior (no image)", "label ceiling"}
+    assert len(rows) == 3 * 2 * 4  # 3 methods x 2 test subjects x 4 sweeps
+    ceiling = [float(r["error_mm"]) for r in rows if r["method"] == "label ceiling" and r["error_mm"] != "-"]
+    assert ceiling and max(ceiling) < 5.0  # the plane rule on true labels finds the joint
+    for r in rows:
+        assert (r["error_mm"] == "-") == bool(r["reason"])
+
+
+def test_foreign_weights_and_data_are_refused(trained: tuple[Path, Path, Path], tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    data, weights, _ = trained
+    foreign = tmp_path / "levels.pt"
+    foreign.write_bytes(weights.read_bytes())
+    meta = json.loads(weights.with_suffix(".json").read_text())
+    meta["task"] = "vertebra"
+    foreign.with_suffix(".json").write_text(json.dumps(meta))
+    assert sonoflow_main(["evaluate", "facets", "--data", str(data), "--weights", str(foreign),
+                          "--out", str(tmp_path / "r")]) == 2
+    assert "task 'vertebra', expected 'facet-frame'" in capsys.readouterr().out
+    assert sonoflow_main(["train", "facets", "--data", str(tmp_path), "--out", str(tmp_path / "x.pt"),
+                          "--quick"]) == 2
+    assert "no manifest.json" in capsys.readouterr().out
+    tampered = tmp_path / "tampered.pt"
+    tampered.write_bytes(weights.read_bytes() + b"\0")
+    tampered.with_suffix(".json").write_text(weights.with_suffix(".json").read_text())
+    assert sonoflow_main(["evaluate", "facets", "--data", str(data), "--weights", str(tampered),
+                          "--out", str(tmp_path / "r")]) == 2
+    assert "sha256 differs" in capsys.readouterr().out
+
+
+def test_a_sweep_without_facet_frames_is_a_miss_with_its_reason(trained: tuple[Path, Path, Path]) -> None:
+    from operators.facets.dataset import load_manifest, load_subject
+    from operators.facets.evaluate import score_sweep
+
+    data, _, _ = trained
+    entry = load_manifest(data)["subjects"][-1]
+    sweep = next(iter(load_subject(data / entry["file"]).sweeps.values()))
+    result = score_sweep(sweep, np.zeros(len(sweep.frames)), entry["seed"], entry["bmi"], "classifier")
+    assert not result.within and "no run of at least 3 frames" in result.reason
