@@ -129,8 +129,9 @@ def test_only_the_planner_commands_the_robot(router: tuple[str, SecureLab], lab:
     us = open_client(secure.client_endpoint(endpoint, "us"))  # a member of the flow, not allowed to command
     planner = open_client(secure.client_endpoint(endpoint, "planner"))
     try:
-        inbox = Inbox()
+        inbox, overheard = Inbox(), Inbox()
         robot.declare_subscriber(COMMAND_KEY, inbox)
+        intruder.declare_subscriber("secure/**", overheard)  # and it cannot listen in either
         for _ in range(20):  # 1 s of forged commands, each returning normally
             intruder.put(COMMAND_KEY, b"intruder")
             us.put(COMMAND_KEY, b"us")
@@ -145,6 +146,7 @@ def test_only_the_planner_commands_the_robot(router: tuple[str, SecureLab], lab:
         assert inbox.wait_for(b"planner-last")
         time.sleep(0.3)
         assert set(inbox.payloads()) == {b"planner", b"planner-last"}
+        assert set(overheard.payloads()) <= {b"intruder"}  # only its own puts, delivered inside its session
     finally:
         for session in (planner, us, intruder, robot):
             session.close()
