@@ -14,9 +14,14 @@ The transforms run in single precision (numpy >= 2 keeps float32 as float32) wit
 forward transform about twice as slow). One forward FFT; the three filtered spectra of every scale go
 through one batched inverse, done as its two 1-D passes with the margin rows dropped between them
 (the second pass then transforms ``rows`` lines, not ``rows + 2 pad``). The filters are cached per
-(shape, wavelengths, bandwidth). At 256x256 this takes about 3/4 of the time of three separate
-``irfft2`` calls (benchmarks/bench_augment.py), with the same output within float32 rounding
-(tests/unit/test_augment.py keeps the three-``irfft2`` reference).
+(shape, wavelengths, bandwidth). At 256x256 on one core this takes about 0.7 of the time of the
+three separate ``numpy.fft.irfft2`` calls it replaced and 0.8 of the same through ``scipy.fft``
+(3.4 against 4.8 and 4.3 ms, interleaved), with the same output within float32 rounding
+(tests/unit/test_augment_snr_reference.py keeps the three-``irfft2`` reference). The FFTs are then
+about three quarters of it. What is left: a smaller padded size would change the output at the
+borders; f_o1 + i f_o2 through one complex inverse (tried: its filter must be the Hermitian part
+of the Riesz pair) was no faster, since a full-grid c2c costs what two half-grid c2r do; ducc0's
+or MKL's (torch's) FFTs measured 20-25 % and 12 % faster here, not worth a dependency.
 """
 
 from __future__ import annotations

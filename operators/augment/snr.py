@@ -130,7 +130,7 @@ class Snr(Transform):
     sigma_on_f: float = 0.41
     bone_margin_px: int = 3
     le_downsample: int = 1
-    """2 computes the local energy at half resolution: about 2.5x faster, LE correlation 0.98 (see monogenic)."""
+    """2 computes the local energy at half resolution: about 2x faster, LE correlation 0.98 (see monogenic)."""
 
     def validate(self) -> None:
         in_range(self.name, "i_b", self.i_b, 0.0, 10.0)
