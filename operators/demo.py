@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from sonoflow.errors import MessageError
 from sonoflow.messages import (
     Image,
     Sample,
@@ -81,8 +82,12 @@ class SummarySink(Operator):
     def on_input(self, port: str, msg: Any, ctx: Context) -> Emitted:
         self._last_stamp_ns = max(self._last_stamp_ns, stamp_ns_of(msg) or 0)
         if port == "image":
+            pixels = array_from_image(msg)
+            if pixels.size == 0:
+                raise MessageError(f"image stamped {stamp_ns_of(msg) or 0} ns has no pixels "
+                                   f"({msg.width}x{msg.height} {msg.encoding})")
             self._frames += 1
-            self._image_sum += float(array_from_image(msg).mean())
+            self._image_sum += float(pixels.mean())
         else:
             self._values.append(float(msg.value))
         return None

@@ -51,6 +51,10 @@ class IgtlLinkError(SonoflowError):
     """The OpenIGTLink link could not be opened or failed: says which host:port and why."""
 
 
+class IgtlInputError(SonoflowError, ValueError):
+    """A message this bridge was fed cannot be sent: says which (its stamp) and why."""
+
+
 # -- pure conversions ------------------------------------------------------------------------------
 
 
@@ -131,7 +135,7 @@ def spacing_mm(info: Any) -> tuple[float, float]:
     """(axial, lateral) pixel spacing in mm of a UsImageInfo; a clear error for a bad one."""
     axial_mm, lateral_mm = float(info.axial_spacing_m) * 1000.0, float(info.lateral_spacing_m) * 1000.0
     if not (math.isfinite(axial_mm) and math.isfinite(lateral_mm) and axial_mm > 0 and lateral_mm > 0):
-        raise ValueError(
+        raise IgtlInputError(
             f"UsImageInfo stamped {stamp_ns_of(info)} ns has spacing axial {info.axial_spacing_m} m, "
             f"lateral {info.lateral_spacing_m} m: both must be positive"
         )

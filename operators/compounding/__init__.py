@@ -19,10 +19,12 @@ __all__ = ["Compounder", "CompoundingOperator", "VolumeError", "VolumeGrid", "fi
 def world_from_pose(pose: Any) -> np.ndarray:
     """4x4 (mm) of a ``geometry_msgs/Pose`` (position in m, quaternion xyzw)."""
     q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w], float)
-    norm = float(np.linalg.norm(q))
-    if not np.isfinite(q).all() or norm < 1e-9:
+    scale = float(np.abs(q).max()) if np.isfinite(q).all() else 0.0
+    # Scaled before the norm: a huge but finite quaternion (1e200) is a rotation, not an overflow.
+    norm = float(np.linalg.norm(q / scale)) * scale if scale > 0 else 0.0
+    if not norm >= 1e-9:
         raise ValueError("pose has a zero or non-finite quaternion")
-    x, y, z, w = q / norm
+    x, y, z, w = (q / scale) / (norm / scale)
     m = np.eye(4)
     m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],

@@ -111,6 +111,21 @@ class _Reporter:
         return [("status", status_msg(stamp_ns, "warning", "summary", detail))]
 
 
+def final_signal_problem(msg: Any) -> str | None:
+    """What makes a final SpatialSignal unusable (None: nothing): a grid point per value, finite."""
+    n = len(msg.values)
+    lengths = {"x_m": len(msg.x_m), "z_m": len(msg.z_m)}
+    if any(length != n for length in lengths.values()):
+        return f"{n} values but " + ", ".join(f"{k} has {v}" for k, v in lengths.items())
+    if not (math.isfinite(msg.spacing_m) and msg.spacing_m > 0):
+        return f"spacing_m {msg.spacing_m} is not a positive number"
+    for name in ("values", "x_m", "z_m"):
+        bad = np.flatnonzero(~np.isfinite(np.asarray(getattr(msg, name), dtype=np.float64)))
+        if bad.size:
+            return f"{name}[{bad[0]}] is {getattr(msg, name)[bad[0]]}"
+    return None
+
+
 class ProcessorConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
     sample_rate_hz: float = Field(100.0, gt=0, description="rate of the input samples; the filters are designed for it")
@@ -472,6 +487,11 @@ class LevelFusion(Operator):
         name = port.removesuffix("_final")
         channel = self.channels[name]
         if port.endswith("_final"):
+            problem = final_signal_problem(msg)
+            if problem is not None:
+                yield from self.report(stamp_ns, "error", "bad_final",
+                                       f"{port} stamped {stamp_ns} ns: {problem}: ignored")
+                return
             channel.final = msg
             if not self._final_sent and all(self.channels[c].final is not None for c in self.needed):
                 yield from self._emit_final(ctx, stamp_ns, from_live=False)

@@ -18,7 +18,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from operators.levels.labels import SCORED_LEVELS, LevelLabelError, LevelSegment, TruthLevels
 from operators.levels.metrics import score_levels
-from sonoflow.messages import GroundTruth, header, message_class
+from sonoflow.errors import MessageError
+from sonoflow.messages import GroundTruth, header, message_class, stamp_ns_of
 from sonoflow.operator import Context, Operator, Yields
 
 LevelEstimate: Any = message_class("sonoflow_msgs/msg/LevelEstimate")
@@ -155,6 +156,10 @@ class LevelSummary(Operator):
     def on_input(self, port: str, msg: Any, ctx: Context) -> None:
         self.last_stamp_ns = max(self.last_stamp_ns, msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
         if port == "levels":
+            lengths = {name: len(getattr(msg, name)) for name in ("levels", "start_m", "end_m", "position_m")}
+            if len(set(lengths.values())) > 1:
+                raise MessageError(f"LevelEstimate stamped {stamp_ns_of(msg)} ns on {port!r}: one entry per level "
+                                   "needed in each of " + ", ".join(f"{k} ({v})" for k, v in lengths.items()))
             if msg.final or self.estimate is None or not self.estimate.final:
                 self.estimate = msg
         elif port == "ground_truth":

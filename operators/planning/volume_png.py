@@ -34,7 +34,11 @@ class SlicesPng(Operator):
         if self._last is None:
             ctx.log.warning("no slice received: %s not written", ctx.config.path)
             return
-        img = self._last
+        img = np.nan_to_num(self._last, nan=0.0, posinf=0.0, neginf=0.0)  # a NaN pixel must not blank the PNG
+        if img.size == 0:
+            ctx.log.warning("the last slice has no pixels (%s): %s not written", "x".join(map(str, img.shape)),
+                            ctx.config.path)
+            return
         top = float(img.max())
         scaled = np.zeros(img.shape) if top <= 0 else img * (255.0 / top)
         out = np.clip(scaled, 0, 255).astype(np.uint8)
