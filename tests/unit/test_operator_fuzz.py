@@ -73,9 +73,9 @@ SKIPPED = {
     "simrig.ops.robot_rig:RobotRig": "tissue grid setup ~10 s; its on_input is fuzzed through PhantomRobotRig",
     "operators.bridges.ros2:Ros2Robot": "setup needs a ROS 2 Zenoh router",
 }
-SHARED = {"operators.levels.classifier:VertebraClassifier": 4, "operators.planning.rig:PhantomRobotRig": 12}
+SHARED = {"operators.levels.classifier:VertebraClassifier": 8, "operators.planning.rig:PhantomRobotRig": 30}
 """Operators with a costly setup: one host serves all examples (this many)."""
-EXAMPLES = 25
+EXAMPLES = 40
 
 
 def _name(cls: type) -> str:
