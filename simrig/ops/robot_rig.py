@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from simrig.ops.common import PROBE_FRAME, SubjectConfig, ground_truth_msg, pose_from_msg, pose_msg
@@ -105,8 +106,12 @@ class RobotRig(Operator):
         sim_ns = stamp_ns - self._origin_ns
         if port == "command":
             target = pose_from_msg(msg.target)
+            # The position as sent, so a refusal names the coordinate that was bad (pose_from_msg
+            # blanks the whole pose); a bad quaternion comes back NaN and is named as such.
+            p = msg.target.position
+            sent_m = np.array([p.x, p.y, p.z], dtype=np.float64)
             # A refusal comes back as a safety event, published on the status key with the next tick.
-            refusal = self.sim.submit_command(Command.make(sim_ns, target.position_m, target.quat_xyzw, msg.force_n))
+            refusal = self.sim.submit_command(Command.make(sim_ns, sent_m, target.quat_xyzw, msg.force_n))
             if refusal is not None:
                 self._last_refusal = f"{refusal.code}: {refusal.reason}"
             return

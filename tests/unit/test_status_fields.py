@@ -41,11 +41,11 @@ def test_the_robot_counts_its_refusals_per_reason_in_its_status_fields() -> None
     out = run_host(host, [("command", c) for c in commands], timers={"tick": TICK_NS})
     fields = host.status_fields()
     assert fields["refused"] == {"force_over_limit": 1, "not_finite": 2}
-    assert fields["last_refusal"].startswith("not_finite: ")
-    assert "position_patient_m" in fields["last_refusal"]  # the field that was wrong
+    assert fields["last_refusal"] == "not_finite: non-finite value in command: position_patient_m[1] is inf"
     # The same refusals went out as events on the status key, one each.
     refused = [m.reason for port, m in out if port == "status" and m.event == "refused"]
     assert [r.split(":")[0] for r in refused] == ["not_finite", "force_over_limit", "not_finite"]
+    assert refused[0].endswith("position_patient_m[1] is nan")  # the coordinate sent, not a blanked pose
     # Through the node's status record (JSON) to the launcher board's line and the recording.
     status = Status.decode(Status(id="robot", state="running", fields=fields).encode())
     assert status is not None and status.fields == fields
