@@ -10,6 +10,8 @@ detected and the labelled plane).  A joint counts as found within 5 mm (the seed
 
 Beside it, on the same sweeps:
 
+- ``classifier, no gate``: the plane rule without the gate at 17.5 mm from the expected joint
+  (the most confident run anywhere in the sweep, which may be a neighbouring joint's);
 - ``prior (no image)``: the sweep's centre, where the robot expects the joint from the level count
   and the population's mean tip-to-joint offset (:func:`operators.facets.dataset.reference_table`);
 - ``label ceiling``: the same plane rule on the ground-truth labels (what a perfect classifier
@@ -32,7 +34,7 @@ from operators.facets.dataset import FacetSweep, along_offset_m, load_manifest, 
 from operators.facets.plane import NoFacetPlane, identify_plane
 
 WITHIN_M = 0.005
-METHODS = ("classifier", "prior (no image)", "label ceiling")
+METHODS = ("classifier", "classifier, no gate", "prior (no image)", "label ceiling")
 
 
 def bmi_group(bmi: float) -> str:
@@ -59,10 +61,19 @@ class JointResult:
         return math.isfinite(self.error_mm) and self.error_mm <= WITHIN_M * 1000
 
 
-def score_sweep(sweep: FacetSweep, probability: np.ndarray, subject: int, bmi: float, method: str,
-                **plane_args: Any) -> JointResult:
-    """One joint's result from a sweep and per-frame facet probabilities."""
+def expected_position_m(sweep: FacetSweep) -> np.ndarray:
+    """Where the robot expected the joint: the probe position at the sweep's centre."""
+    k = int(np.argmin(np.abs(sweep.frame_pose[:, 1, 3] - float(sweep.info["centre_y_m"]))))
+    return np.asarray(sweep.frame_pose[k, :3, 3], dtype=np.float64)
+
+
+def score_sweep(sweep: FacetSweep, probability: np.ndarray, subject: int, bmi: float, method: str, *,
+                gate: bool = True, **plane_args: Any) -> JointResult:
+    """One joint's result from a sweep and per-frame facet probabilities; ``gate``: only runs near
+    where the robot expected the joint (:func:`operators.facets.plane.identify_plane`)."""
     joint_m = np.asarray(sweep.info["joint_m"], dtype=np.float64)
+    if gate:
+        plane_args = {"expected_position_m": expected_position_m(sweep), **plane_args}
     try:
         plane = identify_plane(probability, sweep.frame_pose, **plane_args)
     except NoFacetPlane as exc:
@@ -82,7 +93,7 @@ def _result(pose: np.ndarray, joint_m: np.ndarray, sweep: FacetSweep, subject: i
 def prior_result(sweep: FacetSweep, subject: int, bmi: float) -> JointResult:
     """The no-image plane: the sweep's frame nearest to its centre (where the robot expected the joint)."""
     k = int(np.argmin(np.abs(sweep.frame_pose[:, 1, 3] - float(sweep.info["centre_y_m"]))))
-    return _result(sweep.frame_pose[k], np.asarray(sweep.info["joint_m"]), sweep, subject, bmi, METHODS[1])
+    return _result(sweep.frame_pose[k], np.asarray(sweep.info["joint_m"]), sweep, subject, bmi, METHODS[2])
 
 
 def roc_auc(labels: np.ndarray, score: np.ndarray) -> float:
@@ -141,8 +152,9 @@ def evaluate(root: Path, weights: Path, *, split: str = "test", progress: Callab
             labels.append(sweep.frame_label.astype(np.int64))
             probs.append(p)
             results.append(score_sweep(sweep, p, subject.seed, bmi, METHODS[0]))
+            results.append(score_sweep(sweep, p, subject.seed, bmi, METHODS[1], gate=False))
             results.append(prior_result(sweep, subject.seed, bmi))
-            results.append(score_sweep(sweep, sweep.frame_label.astype(np.float64), subject.seed, bmi, METHODS[2]))
+            results.append(score_sweep(sweep, sweep.frame_label.astype(np.float64), subject.seed, bmi, METHODS[3]))
         say(f"subject {subject.seed} (BMI {bmi:.1f}): {len(subject.sweeps)} sweeps")
     frame_scores = scores(np.concatenate(labels), np.concatenate(probs))
     frame_scores["auc"] = roc_auc(np.concatenate(labels), np.concatenate(probs))

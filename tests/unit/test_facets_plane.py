@@ -120,3 +120,18 @@ def test_roc_auc_against_pairs() -> None:
     assert roc_auc(labels, score) == pytest.approx(pairs)
     assert roc_auc(np.array([1, 1, 0]), np.array([0.9, 0.8, 0.1])) == 1.0
     assert math.isnan(roc_auc(np.zeros(3), np.ones(3)))
+
+
+def test_gate_drops_a_neighbouring_joints_run() -> None:
+    poses = straight_sweep(50)  # 0..49 mm
+    p = np.zeros(50)
+    p[20:26] = 0.8  # the target, centre 22.5 mm: sum 4.8
+    p[40:50] = 0.9  # the neighbour at the sweep's end, centre 44.5 mm: sum 9.0
+    assert identify_plane(p, poses).start == 40
+    expected = poses[25, :3, 3]  # the robot expected the joint at 25 mm
+    plane = identify_plane(p, poses, expected_position_m=expected)
+    assert plane.start == 20 and plane.pose[1, 3] == pytest.approx(0.0225)
+    with pytest.raises(NoFacetPlane, match=r"all farther than 17\.5 mm .*\(\+19\.5 mm\)"):
+        identify_plane(np.where(np.arange(50) >= 40, 0.9, 0.0), poses, expected_position_m=expected)
+    with pytest.raises(FacetPlaneError, match="expected_position_m"):
+        identify_plane(p, poses, expected_position_m=np.array([0.0, np.nan, 0.0]))

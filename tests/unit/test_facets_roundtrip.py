@@ -68,13 +68,14 @@ def test_weights_metadata_names_seed_data_and_metrics(trained: tuple[Path, Path,
 def test_report_has_every_method_per_joint(trained: tuple[Path, Path, Path]) -> None:
     _, _, results = trained
     text = (results / "facets.md").read_text()
-    for method in ("classifier", "prior (no image)", "label ceiling"):
+    methods = {"classifier", "classifier, no gate", "prior (no image)", "label ceiling"}
+    for method in methods:
         assert f"| {method} | all |" in text
     assert "37/40" in text
     with (results / "facets.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert {r["method"] for r in rows} == {"classifier", "prior (no image)", "label ceiling"}
-    assert len(rows) == 3 * 2 * 4  # 3 methods x 2 test subjects x 4 sweeps
+    assert {r["method"] for r in rows} == methods
+    assert len(rows) == 4 * 2 * 4  # 4 methods x 2 test subjects x 4 sweeps
     ceiling = [float(r["error_mm"]) for r in rows if r["method"] == "label ceiling" and r["error_mm"] != "-"]
     assert ceiling and max(ceiling) < 5.0  # the plane rule on true labels finds the joint
     for r in rows:
