@@ -70,7 +70,8 @@ JOINTS: tuple[str, ...] = ("L5-S1", "L4-L5", "L3-L4", "L2-L3", "L1-L2")
 SIDES: tuple[str, ...] = ("left", "right")
 SIDE_SIGN = {"left": -1.0, "right": 1.0}
 REFERENCE_SEEDS = tuple(range(990_000, 990_032))
-"""The population the robot's no-image prior comes from; never a dataset subject (those are S * 1000 + k)."""
+"""The population the robot's no-image prior comes from; never a dataset subject (those are S * 1000 + k;
+:func:`subject_seeds` refuses a seed whose subjects would be these)."""
 SPLIT_FRACTIONS = (12, 3, 4)
 """The seed's train / validation / test subjects (ch. 6.2.8), scaled to the cohort."""
 
@@ -319,6 +320,10 @@ def subject_seeds(n_subjects: int, seed: int) -> list[tuple[int, str]]:
     if not 0 <= seed < 9_000_000 or n_subjects > 1000:
         raise FacetDatasetError(f"--seed {seed} / --subjects {n_subjects}: seed 0..8999999, at most 1000 subjects")
     n_train, n_val, _ = split_counts(n_subjects)
+    clash = sorted(set(range(seed * 1000, seed * 1000 + n_subjects)) & set(REFERENCE_SEEDS))
+    if clash:
+        raise FacetDatasetError(f"--seed {seed}: subjects {clash[0]}.. are the no-image prior's reference "
+                                f"population ({REFERENCE_SEEDS[0]}..{REFERENCE_SEEDS[-1]}); use another seed")
     return [(seed * 1000 + k, "train" if k < n_train else ("val" if k < n_train + n_val else "test"))
             for k in range(n_subjects)]
 

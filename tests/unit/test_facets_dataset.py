@@ -133,6 +133,8 @@ def test_split_and_seed_checks() -> None:
     with pytest.raises(FacetDatasetError, match="at least 3"):
         split_counts(2)
     assert [s for s, _ in subject_seeds(4, 2)] == [2000, 2001, 2002, 2003]
+    with pytest.raises(FacetDatasetError, match="reference population"):
+        subject_seeds(5, 990)
     with pytest.raises(FacetDatasetError, match="unknown joints"):
         FacetSettings(joints=("L9-L10",))
 
