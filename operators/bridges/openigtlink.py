@@ -37,6 +37,7 @@ HEADER_SIZE = pyigtl.MessageBase.IGTL_HEADER_SIZE  # 58 bytes
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
 _IMAGE_HEADER = struct.Struct("> H B B B B H H H 12f H H H H H H")  # 72 bytes, after any extended header
 _EXTENDED_HEADER = struct.Struct("> H H I I")
+_U16 = struct.Struct("> H")
 MAX_BODY_BYTES = 256 * 1024 * 1024
 _SCALAR_TYPES = {2: np.int8, 3: np.uint8, 4: np.int16, 5: np.uint16, 6: np.int32, 7: np.uint32,
                  10: np.float32, 11: np.float64}
@@ -138,7 +139,37 @@ def _content(head: IgtlHeader, body: bytes | bytearray | memoryview) -> memoryvi
     end = len(view) - meta_header_size - meta_size
     if ext_size < _EXTENDED_HEADER.size or end < ext_size:
         raise IgtlFormatError(f"{head.message_type} from {head.device_name!r}: inconsistent extended header")
+    _check_metadata(head, view[end:], meta_header_size)
     return view[ext_size:end]
+
+
+_TEXT_ENCODINGS = {3: "US-ASCII", 106: "UTF-8"}  # the IANA character sets pyigtl decodes
+
+
+def _check_metadata(head: IgtlHeader, meta: memoryview, header_size: int) -> None:
+    """Index count and value encodings of the metadata, which pyigtl would trip over with a TypeError."""
+    if not header_size:
+        return
+    count = _U16.unpack_from(meta)[0] if header_size >= 2 else -1
+    if count < 0 or header_size < 2 + 8 * count:
+        raise IgtlFormatError(f"{head.message_type} from {head.device_name!r}: a {header_size}-byte metadata "
+                              f"header cannot index {count} entries")
+    for i in range(count):
+        encoding = _U16.unpack_from(meta, 2 + 8 * i + 2)[0]
+        if encoding not in _TEXT_ENCODINGS:
+            raise IgtlFormatError(f"{head.message_type} from {head.device_name!r}: metadata entry {i} has text "
+                                  f"encoding {encoding} (known: {_TEXT_ENCODINGS})")
+
+
+def _unpack(msg: Any, head: IgtlHeader, body: bytes | memoryview, where: str) -> None:
+    """pyigtl's unpack on untrusted bytes: it raises assorted types (a TypeError from its own
+    ``raise "Unsupported encoding"`` on bad metadata), all of them a malformed message here."""
+    try:
+        msg.unpack(_pyigtl_fields(head), body)
+    except MemoryError:
+        raise
+    except Exception as exc:
+        raise IgtlFormatError(f"{where}: {exc if isinstance(exc, ValueError | struct.error) else repr(exc)}") from exc
 
 
 def _pyigtl_fields(head: IgtlHeader) -> dict[str, Any]:
@@ -168,11 +199,8 @@ def parse_image(head: IgtlHeader, body: bytes | bytearray | memoryview) -> IgtlI
             f"({expected} bytes) but carries {carried} bytes of pixels"
         )
     msg = pyigtl.ImageMessage()
-    try:
-        # A view keeps the pixels uncopied; pyigtl decodes version-2 metadata only from bytes.
-        msg.unpack(_pyigtl_fields(head), memoryview(body) if head.version < 2 else bytes(body))
-    except (ValueError, NotImplementedError, struct.error) as exc:
-        raise IgtlFormatError(f"{where}: {exc}") from exc
+    # A view keeps the pixels uncopied; pyigtl decodes version-2 metadata only from bytes.
+    _unpack(msg, head, memoryview(body) if head.version < 2 else bytes(body), where)
     pixels = msg.image[0]  # (k, j, i[, c]) -> (rows j, cols i[, c])
     if pixels.dtype.byteorder == ">":
         pixels = pixels.astype(pixels.dtype.newbyteorder("<"))
@@ -185,7 +213,7 @@ def parse_transform(head: IgtlHeader, body: bytes | bytearray | memoryview) -> n
     if len(content) != 48:
         raise IgtlFormatError(f"TRANSFORM from device {head.device_name!r}: {len(content)} bytes, expected 48")
     msg = pyigtl.TransformMessage()
-    msg.unpack(_pyigtl_fields(head), bytes(body))
+    _unpack(msg, head, bytes(body), f"TRANSFORM from device {head.device_name!r}")
     return np.asarray(msg.matrix, dtype=np.float64)
 
 
@@ -209,7 +237,11 @@ def pose_message(matrix_mm: np.ndarray, *, stamp_ns: int, frame_id: str) -> Any:
     """``geometry_msgs/PoseStamped`` (metres, quaternion xyzw) of a rigid 4x4 transform in mm."""
     if not np.all(np.isfinite(matrix_mm)):
         raise IgtlFormatError("TRANSFORM holds NaN or infinity")
-    x, y, z, w = Rotation.from_matrix(matrix_mm[:3, :3]).as_quat()  # nearest rotation, if not orthonormal
+    try:
+        x, y, z, w = Rotation.from_matrix(matrix_mm[:3, :3]).as_quat()  # nearest rotation, if not orthonormal
+    except ValueError as exc:  # a reflection or a singular matrix has no nearest rotation
+        det = float(np.linalg.det(matrix_mm[:3, :3]))
+        raise IgtlFormatError(f"TRANSFORM rotation part is not a rotation (determinant {det:.3g})") from exc
     t = matrix_mm[:3, 3] / 1000
     return PoseStamped(header=header(stamp_ns, frame_id),
                        pose=Pose(position=Point(x=float(t[0]), y=float(t[1]), z=float(t[2])),
