@@ -14,15 +14,18 @@ that is not ours.  Case ``i`` of ``--seed s`` is mutated by ``default_rng([s, ta
 from __future__ import annotations
 
 import argparse
+import atexit
 import io
 import multiprocessing as mp
 import resource
+import shutil
 import signal
 import struct
 import sys
 import tempfile
 import time
 import traceback
+import warnings
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -284,6 +287,7 @@ def target(name: str) -> Target:
     """Seeds and reader of one target (built once per process)."""
     if name == "mcap":
         work = Path(tempfile.mkdtemp(prefix="fuzz-readers-"))
+        atexit.register(shutil.rmtree, work, ignore_errors=True)  # forked children leave via os._exit
         reference = REFERENCE.read_bytes()
         small = small_recording(work / "small.mcap")
         seeds = [reference, without_crcs(reference), small, without_crcs(small)]
@@ -382,6 +386,7 @@ def fuzz(name: str, seed: int, seconds: float, case_s: float, memory_mib: int, o
 
 
 def _child(name: str, args: argparse.Namespace, progress: Any, conn: Any) -> None:
+    warnings.simplefilter("error")  # as under pytest: a reader warning on hostile input is a finding too
     conn.send(fuzz(name, args.seed, args.seconds, args.case_s, args.memory_mib, args.out, progress))
     conn.close()
 
@@ -447,8 +452,8 @@ def check_seeds() -> None:
     for name in TARGETS:
         t = target(name)
         for i, data in enumerate(t.seeds):
-            t.run(data, np.random.default_rng(0))
-            assert data is t.seeds[i]
+            if t.run(data, np.random.default_rng(0)) == 0:
+                raise SystemExit(f"{name} seed {i} holds no messages: nothing to fuzz")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -191,6 +191,8 @@ def parse_image(head: IgtlHeader, body: bytes | bytearray | memoryview) -> IgtlI
         raise IgtlFormatError(f"{where}: unknown scalar type {scalar_type} (known: {sorted(_SCALAR_TYPES)})")
     if size_k != 1:
         raise IgtlFormatError(f"{where}: a volume of {size_k} slices; this bridge takes 2-D images")
+    if not np.all(np.isfinite(fields[8:20])):  # pyigtl would carry them into the matrix (and the spacing)
+        raise IgtlFormatError(f"{where}: the axes, spacing or centre hold NaN or infinity")
     expected = size_i * size_j * size_k * max(components, 1) * np.dtype(dtype).itemsize
     carried = len(content) - _IMAGE_HEADER.size
     if carried != expected:

@@ -5,7 +5,8 @@ inbound bridge with a foreign exception instead of IgtlFormatError (which the op
 a version-2 message whose metadata names an unknown text encoding (pyigtl then does ``raise "..."``,
 a TypeError; now checked before pyigtl sees it, and any other pyigtl exception is wrapped too), and a
 TRANSFORM whose rotation part is a reflection or singular (scipy's ``Rotation.from_matrix`` raises
-ValueError).
+ValueError); and an IMAGE whose axes or centre hold NaN/inf (pyigtl warned computing its origin, and the
+NaN spacing reached UsImageInfo).
 """
 
 from __future__ import annotations
@@ -54,6 +55,15 @@ def test_transform_metadata_in_an_unknown_encoding_is_our_error_naming_the_devic
     head, body = split(with_metadata_encoding(pyigtl.TransformMessage(np.eye(4), device_name="Probe"), 7))
     with pytest.raises(IgtlFormatError, match=r"TRANSFORM from 'Probe': metadata entry 0 has text encoding 7"):
         parse_transform(head, body)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_an_image_whose_axes_are_not_finite_is_refused_before_pyigtl_warns(value: float) -> None:
+    head, body = split(pyigtl.ImageMessage(np.zeros((1, 4, 5), np.uint8), device_name="Image_Reference").pack())
+    bad = bytearray(body)
+    bad[12 + 4 * 3 : 12 + 4 * 4] = struct.pack("> f", value)  # the 4th of the 12 floats: the first of s
+    with pytest.raises(IgtlFormatError, match=r"'Image_Reference': the axes, spacing or centre hold NaN or infinity"):
+        parse_image(head, bad)
 
 
 @pytest.mark.parametrize(("diagonal", "det"), [((1.0, 1.0, -1.0), "-1"), ((1.0, 1.0, 0.0), "0")])
