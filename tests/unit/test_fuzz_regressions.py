@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import struct
+import time
 
 import numpy as np
 import pyigtl
@@ -99,3 +100,27 @@ def test_two_seconds_of_fuzzing_find_nothing_foreign(name: str) -> None:
     assert tally.cases > 10
     assert sum(tally.ours.values()) > 0 and tally.ok > 0  # the mutations both break and spare the input
     assert (tally.foreign, tally.hangs, tally.memory, tally.crashed) == (0, 0, 0, ""), tally.findings
+
+
+def test_the_fuzzer_counts_a_hang_a_memory_blow_up_and_a_foreign_exception(monkeypatch: pytest.MonkeyPatch) -> None:
+    """It is not blind: each kind of finding lands in its own column, with a reproducer line."""
+    calls = iter(range(10**9))
+
+    def run(data: bytes, rng: np.random.Generator) -> int:
+        i = next(calls)
+        if i == 0:
+            time.sleep(30)  # the alarm interrupts it
+        if i == 1:
+            raise MemoryError
+        if i == 2:
+            raise KeyError("not ours")
+        raise IgtlFormatError("ours")
+
+    stream, sizes = fuzz_readers.igtl_stream()
+    monkeypatch.setattr(fuzz_readers, "target", lambda name: fuzz_readers.Target(name, [stream], [sizes], run))
+    tally = fuzz_readers.fuzz("igtl", seed=0, seconds=0.5, case_s=0.2, memory_mib=0, out=None)
+    assert (tally.hangs, tally.memory, tally.foreign) == (1, 1, 1)
+    assert tally.ours["IgtlFormatError"] == tally.cases - 3 and tally.ok == 0
+    assert [line.split(": ", 1)[1] for line in tally.findings] == [
+        "hang (no answer in 0.2 s)", "MemoryError (allocated past the address-space cap)", "KeyError: 'not ours'"]
+    assert "--replay igtl:2" in tally.findings[2]
