@@ -578,8 +578,22 @@ def prepare_process(args: argparse.Namespace) -> bool:
             ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
         if os.getppid() != args.parent_pid:
             return False
+        threading.Thread(target=_watch_parent, args=(args.parent_pid,), name="parent-watch", daemon=True).start()
     tune_allocator()
     return True
+
+
+PARENT_POLL_S = 0.5
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Send ourselves the parent-death signal once the launcher is gone, in case the kernel's was
+    missed: CI once found a node adopted by init, still running 9 minutes after its launcher was
+    SIGKILLed, which a SIGTERM by hand then ended.  The process's own SIGTERM handling decides
+    what that means (a node exits, a recorder closes its file)."""
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
+    os.kill(os.getpid(), signal.SIGTERM)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import io
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 from sonoflow.flow import load_flow
 from sonoflow.launcher import Child, Console, Launcher
@@ -26,3 +30,27 @@ def test_a_child_that_exits_after_the_reap_is_reaped_before_the_flow_ends() -> N
     launcher._reap(0.0)
     assert not launcher.busy()
     assert child.outcome == "done"
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+def test_an_operator_whose_launcher_died_ends_even_without_the_parent_death_signal() -> None:
+    """The kernel's parent-death signal was once missed in CI (a node adopted by init ran on); the
+    node's parent watch ends it anyway.  Here the "launcher" is a shell that starts the process in
+    the background and exits, and nothing arms the parent-death signal."""
+    code = ("import sys, threading, time; from sonoflow.node import _watch_parent; "
+            "threading.Thread(target=_watch_parent, args=(int(sys.argv[1]),), daemon=True).start(); time.sleep(60)")
+    shell = subprocess.run(["sh", "-c", f'"{sys.executable}" -c "{code}" $$ >/dev/null 2>&1 & echo $!'],
+                           cwd=REPO, capture_output=True, text=True, check=True, timeout=30)
+    pid = int(shell.stdout.strip())
+    deadline = time.monotonic() + 20.0
+    while not _gone(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not _gone(pid):
+        os.kill(pid, signal.SIGKILL)
+        raise AssertionError(f"process {pid} outlived its parent by 20 s")
