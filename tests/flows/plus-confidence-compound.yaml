@@ -2,6 +2,9 @@
 # confidence map into confidence-weighted compounding, which writes the NRRD at the end.
 flow: plus-compound
 namespace: pluscc
+# Sim time, so every frame reaches the confidence map whatever the load (a device source would
+# default to wall time, where a slow consumer drops frames by design).
+clock: sim
 operators:
   - id: plus
     use: operators.plus.player:PlusSequencePlayer

@@ -49,7 +49,9 @@ def test_downstream_of_the_rig_emulator() -> None:
 
 
 def test_a_live_flow_augments_a_real_plus_stream_identically_twice(tmp_path: Path) -> None:
-    """PLUS player -> augment in real processes: every frame out, and the same bytes for the same seed."""
+    """PLUS player -> augment in real processes: every frame out, and the same bytes for the same seed.
+    In sim time: a flow with a device source defaults to wall time, where a slow consumer drops frames
+    by design, so under load two runs differed (CI: 19 of 21 frames in the second run)."""
     real = REPO.parent / "shared" / "data" / "real_us"
     if not real.exists():
         pytest.skip("shared real data not present")
@@ -57,6 +59,7 @@ def test_a_live_flow_augments_a_real_plus_stream_identically_twice(tmp_path: Pat
     flow.write_text(f"""flow: plus-augment
 namespace: plusaug
 seed: 4
+clock: sim
 operators:
   - id: plus
     use: operators.plus.player:PlusSequencePlayer
