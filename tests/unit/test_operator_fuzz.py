@@ -41,10 +41,8 @@ import importlib
 import math
 import pkgutil
 import re
-import signal
 import socket
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from functools import cache
 from pathlib import Path
 from typing import Any, Literal
@@ -59,6 +57,7 @@ from sonoflow.host import OperatorHost
 from sonoflow.messages import TYPESTORE, decode, encode, message_class, msgtype_of
 from sonoflow.operator import Operator, Source
 from sonoflow.timers import tick
+from tests.unit.test_properties import deadline
 
 # numpy's overflow/invalid-value RuntimeWarnings on huge and infinite values are not errors in a
 # live node (warnings are not raised there); pytest raises them, which would make every float
@@ -254,19 +253,6 @@ def _as_received(msg: Any) -> Any:
 
 # --------------------------------------------------------------------------- running
 
-
-@contextmanager
-def deadline(seconds: float, what: str) -> Iterator[None]:
-    def expired(signum: int, frame: Any) -> None:
-        raise AssertionError(f"{what}: no answer within {seconds} s: hangs on this input")
-
-    previous = signal.signal(signal.SIGALRM, expired)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
 
 
 def _is_tick(cls: type[Operator], port: str) -> bool:

@@ -54,11 +54,11 @@ SETTINGS = settings(
 
 
 @contextmanager
-def deadline(seconds: float) -> Iterator[None]:
-    """Fail instead of hanging: a decoder or reader stuck in a loop trips the alarm."""
+def deadline(seconds: float, what: str = "") -> Iterator[None]:
+    """Fail instead of hanging: a decoder, reader or operator stuck in a loop trips the alarm."""
 
     def expired(signum: int, frame: Any) -> None:
-        raise AssertionError(f"no answer within {seconds} s: hangs on this input")
+        raise AssertionError(f"{what + ': ' if what else ''}no answer within {seconds} s: hangs on this input")
 
     previous = signal.signal(signal.SIGALRM, expired)
     signal.setitimer(signal.ITIMER_REAL, seconds)
