@@ -347,6 +347,12 @@ def cmd_compose(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from sonoflow.faults.doctor import main as doctor
+
+    return doctor(args.profile, args.only)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sonoflow", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -445,6 +451,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--secure", metavar="DIR", help="mutual TLS and access control with the certificates of "
                    "`sonoflow certs FLOW --out DIR --host zenoh` (DIR relative to the compose file)")
     p.set_defaults(func=cmd_compose)
+
+    p = sub.add_parser("doctor", help="inject faults into small flows and print how the rig reacted (Markdown)")
+    p.add_argument("--profile", choices=["quick", "full"], default="quick",
+                   help="quick: a few injections per scenario; full: the counts of issue 13")
+    p.add_argument("--only", metavar="NAME", help="run one scenario, e.g. operator-kill")
+    p.set_defaults(func=cmd_doctor)
 
     for entry in importlib.metadata.entry_points(group="sonoflow.commands"):
         entry.load()(sub)  # e.g. simrig's ``simulate``: commands of packages built on the runtime
