@@ -14,7 +14,6 @@ core and is the quick profile's network (the tests' round trip).
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -25,9 +24,10 @@ from typing import Any
 import numpy as np
 
 from operators.facets.dataset import FacetDatasetError, load_frames, load_manifest, manifest_sha256
-from operators.levels.classifier import file_sha256, metadata_path, predict, save_weights
+from operators.levels.classifier import predict, save_weights
 from operators.levels.dataset import FrameSet, git_revision
 from operators.levels.train import _Deterministic, cpu_model, scores
+from operators.weights import load_state, metadata_path, read_metadata
 
 Progress = Callable[[str], None]
 ARCHS = ("resnet18", "small")
@@ -210,27 +210,16 @@ def train_and_save(root: Path, out: Path, cfg: FacetTrainConfig, progress: Progr
 
 def load_facet_model(path: Path | str) -> tuple[Any, dict[str, Any]]:
     """The network and metadata of ``WEIGHTS.pt`` + ``WEIGHTS.json`` from :func:`train_and_save`, checked."""
-    import torch
-
     path = Path(path)
-    meta_file = metadata_path(path)
-    if not path.is_file():
-        raise FacetModelError(f"weights file {path} does not exist (train one with `sonoflow train facets --data DIR "
-                              f"--out {path}`)")
-    if not meta_file.is_file():
-        raise FacetModelError(f"weights {path} have no metadata {meta_file}")
-    try:
-        meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as exc:
-        raise FacetModelError(f"{meta_file}: not JSON: {exc}") from exc
+    meta = read_metadata(path, FacetModelError, train_hint=f"sonoflow train facets --data DIR --out {path}",
+                         require_sha256=True)
     if meta.get("task") != TASK:
-        raise FacetModelError(f"{meta_file}: task {meta.get('task')!r}, expected {TASK!r} (a facet classifier)")
-    if meta.get("weights_sha256") != file_sha256(path):
-        raise FacetModelError(f"{path}: sha256 differs from {meta_file} (the weights were replaced after training)")
+        raise FacetModelError(f"{metadata_path(path)}: task {meta.get('task')!r}, expected {TASK!r} (a facet "
+                              "classifier)")
     model = build_facet_network(str(meta["arch"]), int(meta["input_size"]))
     try:
-        model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-    except Exception as exc:  # torch raises many kinds for a corrupt or foreign file: report them as one
+        model.load_state_dict(load_state(path, FacetModelError))
+    except (RuntimeError, KeyError) as exc:
         raise FacetModelError(f"{path}: does not fit {meta['arch']}: {str(exc).splitlines()[0]}") from exc
     model.eval()
     return model, meta

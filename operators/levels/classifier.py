@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import hashlib
 import json
 import warnings
 from collections.abc import Iterator, Sequence
@@ -30,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from operators.weights import file_sha256, load_state, metadata_path, read_metadata
 from sonoflow.errors import MessageError
 from sonoflow.messages import Image, Sample, array_from_image, header, message_class, stamp_ns_of
 from sonoflow.operator import Context, Operator, Yields
@@ -129,14 +129,6 @@ def predict(model: Any, frames: NDArray[np.uint8] | Sequence[NDArray[np.uint8]],
 # --------------------------------------------------------------------------- weights files
 
 
-def metadata_path(weights: Path | str) -> Path:
-    return Path(weights).with_suffix(".json")
-
-
-def file_sha256(path: Path | str) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 STORES = ("float32", "float16", "int8")
 
 
@@ -192,32 +184,17 @@ def save_weights(model: Any, path: Path | str, metadata: dict[str, Any], *, stor
 
 def load_classifier(path: Path | str) -> tuple[Any, dict[str, Any]]:
     """The model and its metadata from ``WEIGHTS.pt`` + ``WEIGHTS.json``, checked against each other."""
-    torch = _torch()
     path = Path(path)
     meta_file = metadata_path(path)
-    if not path.is_file():
-        raise ClassifierError(f"weights file {path} does not exist (train one with `sonoflow train classifier "
-                              f"--data DIR --out {path}`)")
-    if not meta_file.is_file():
-        raise ClassifierError(f"weights {path} have no metadata {meta_file} (architecture, input size)")
-    try:
-        meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as exc:
-        raise ClassifierError(f"{meta_file}: not JSON: {exc}") from exc
+    meta = read_metadata(path, ClassifierError, train_hint=f"sonoflow train classifier --data DIR --out {path}")
     for key in ("arch", "input_size"):
         if key not in meta:
             raise ClassifierError(f"{meta_file}: no {key!r}")
     if meta.get("input_normalisation", INPUT_NORMALISATION) != INPUT_NORMALISATION:
         raise ClassifierError(f"{meta_file}: input normalisation {meta['input_normalisation']!r}, this code feeds "
                               f"{INPUT_NORMALISATION!r}")
-    digest = meta.get("weights_sha256")
-    if digest is not None and digest != file_sha256(path):
-        raise ClassifierError(f"{path}: sha256 differs from {meta_file} (the weights were replaced after training)")
     model = build_network(str(meta["arch"]))
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many kinds for a corrupt file: report them as one
-        raise ClassifierError(f"{path}: not a torch state_dict: {exc}") from exc
+    state = load_state(path, ClassifierError)
     try:
         model.load_state_dict(_restored(state))
     except (RuntimeError, AttributeError, KeyError) as exc:

@@ -29,6 +29,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from operators.levels.labels import CLASSES, NUM_CLASSES, SIGNAL_CHANNELS
+from operators.weights import metadata_path, read_metadata
 
 FloatArray = NDArray[np.float32]
 IntArray = NDArray[np.int64]
@@ -242,11 +243,6 @@ def tcn_classes(model: MultiStageTcn, signal: np.ndarray) -> IntArray:
     return np.asarray(np.argmax(tcn_probabilities(model, signal), axis=0), dtype=np.int64)
 
 
-def metadata_path(weights_path: str | Path) -> Path:
-    """Where the JSON of a weights file lives: beside it, ``.json`` for its suffix."""
-    return Path(weights_path).with_suffix(".json")
-
-
 def save_tcn(model: MultiStageTcn, path: str | Path, *, signals: str,
              metadata: Mapping[str, Any] | None = None) -> Path:
     """Write the weights to ``path`` and the JSON beside it; returns the JSON's path.
@@ -278,17 +274,9 @@ def load_tcn(path: str | Path) -> tuple[MultiStageTcn, dict[str, Any]]:
     """The network saved at ``path`` (in eval mode) and its JSON; a clear error for a bad pair."""
     weights = Path(path)
     meta_file = metadata_path(weights)
-    if not weights.is_file():
-        raise TcnError(f"{weights}: no such weights file")
-    if not meta_file.is_file():
-        raise TcnError(f"{weights}: its metadata {meta_file.name} is missing")
-    try:
-        meta = json.loads(meta_file.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise TcnError(f"{meta_file}: not readable JSON ({exc})") from exc
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise TcnError(f"{meta_file}: format is {meta.get('format') if isinstance(meta, dict) else None!r}, "
-                       f"expected {FORMAT!r}")
+    meta = read_metadata(weights, TcnError, train_hint="sonoflow train tcn --help")
+    if meta.get("format") != FORMAT:
+        raise TcnError(f"{meta_file}: format is {meta.get('format')!r}, expected {FORMAT!r}")
     if meta.get("classes") != list(CLASSES):
         raise TcnError(f"{meta_file}: classes {meta.get('classes')} differ from this version's {list(CLASSES)}")
     try:

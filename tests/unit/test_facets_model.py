@@ -81,7 +81,7 @@ def test_load_checks_task_hash_and_architecture(tmp_path: Path) -> None:
     path.with_suffix(".json").write_text(json.dumps(meta))
     with pytest.raises(FacetModelError, match="does not fit resnet18"):
         load_facet_model(path)
-    with pytest.raises(FacetModelError, match="does not exist"):
+    with pytest.raises(FacetModelError, match="no such weights file"):
         load_facet_model(tmp_path / "none.pt")
     (tmp_path / "bare.pt").write_bytes(path.read_bytes())
     with pytest.raises(FacetModelError, match="no metadata"):

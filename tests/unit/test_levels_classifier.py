@@ -98,7 +98,7 @@ def test_weights_round_trip(tmp_path: Path, store: str) -> None:
 
 def test_missing_or_mismatched_weights_fail_setup_clearly(tmp_path: Path) -> None:
     frame = ("image", image_from_array(np.zeros((512, 256), np.uint8), stamp_ns=1))
-    with pytest.raises(ClassifierError, match="does not exist"):
+    with pytest.raises(ClassifierError, match="no such weights file"):
         run_operator(VertebraClassifier, [frame], config={"weights": str(tmp_path / "none.pt")})
     path = tiny_weights(tmp_path)
     meta = json.loads(path.with_suffix(".json").read_text())
