@@ -382,7 +382,8 @@ class Patient:
         Marches down in steps of at most 0.47 mm (every bone part is thicker than 4 mm; a coarser
         0.8 mm step was tried and skipped a rounded rim on 0.05 % of rays) and bisects the entry
         to 2 um.  Rays are sorted into 4 mm cells first so that the bone culling works
-        on compact bundles, and done 4096 at a time.
+        on compact bundles, and done 1024 at a time (each ray's depth is the same whatever its
+        bundle; 4096 made bundles span two strips of cells and took 2-3x longer on a contact grid).
         """
         x, y = np.broadcast_arrays(np.asarray(x_m, dtype=np.float64), np.asarray(y_m, dtype=np.float64))
         shape = x.shape
@@ -390,8 +391,8 @@ class Patient:
         cell = np.floor((xf - xf.min(initial=0.0)) / 0.004) * 1e6 + np.floor((yf - yf.min(initial=0.0)) / 0.004)
         order = np.argsort(cell, kind="stable")
         out = np.empty(xf.size)
-        for start in range(0, xf.size, 4096):
-            rays = order[start : start + 4096]
+        for start in range(0, xf.size, 1024):
+            rays = order[start : start + 1024]
             out[rays] = self._bone_depth_sorted(xf[rays], yf[rays], max_depth_m)
         return np.asarray(out.reshape(shape), dtype=np.float64)
 
@@ -419,7 +420,13 @@ class Patient:
 
     def soft_tissue_thickness_m(self, x_m: ArrayLike, y_m: ArrayLike) -> FloatArray:
         """Compressible tissue over bone, capped at :data:`SUPPORT_DEPTH_M` where bone is deep."""
-        return np.minimum(self.bone_depth_m(x_m, y_m), SUPPORT_DEPTH_M)
+        return self.thickness_from_bone_depth_m(self.bone_depth_m(x_m, y_m))
+
+    @staticmethod
+    def thickness_from_bone_depth_m(bone_depth_m: FloatArray) -> FloatArray:
+        """:meth:`soft_tissue_thickness_m` from depths :meth:`bone_depth_m` already gave: a caller
+        that needs both (``GriddedTissue.from_surface``) marches the rays once."""
+        return np.asarray(np.minimum(bone_depth_m, SUPPORT_DEPTH_M), dtype=np.float64)
 
     # ----------------------------------------------------------------------------- labels
 

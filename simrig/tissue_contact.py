@@ -169,7 +169,10 @@ class GriddedTissue:
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
         skin = np.asarray(surface.skin_z_m(gx, gy), dtype=np.float64).reshape(nx, ny)
         bone = np.asarray(surface.bone_depth_m(gx, gy), dtype=np.float64).reshape(nx, ny)
-        thick = np.asarray(surface.soft_tissue_thickness_m(gx, gy), dtype=np.float64).reshape(nx, ny)
+        # A surface that derives its thickness from the bone depth (Patient) is not marched twice.
+        from_bone = getattr(surface, "thickness_from_bone_depth_m", None)
+        thick_m = from_bone(bone) if from_bone is not None else surface.soft_tissue_thickness_m(gx, gy)
+        thick = np.asarray(thick_m, dtype=np.float64).reshape(nx, ny)
         bone = np.minimum(bone, 1.0)  # "no bone within reach" (inf) would poison interpolation
         if smoothing_m > 0.0:
             from scipy.ndimage import gaussian_filter
