@@ -11,7 +11,11 @@ MATLAB code's construction, reproduced to ~3e-8 on its reference image (tests/un
 Speed comes from what stays fixed between frames of one stream: the graph, the sparsity pattern of
 the reduced Laplacian and the fill-reducing ordering plus symbolic Cholesky analysis (CHOLMOD, via
 cvxopt, whose wheel bundles SuiteSparse) are computed once per shape and sink; a frame costs the
-edge weights, one numeric factorisation and two triangular solves. The result is exact (a direct
+edge weights, one numeric factorisation and two triangular solves. The ordering is a geometric
+nested dissection of the pixel grid (``grid_nested_dissection``): cvxopt's CHOLMOD is built without
+METIS, so its own choice is AMD, which on this 8-neighbour grid needs 4.2e8 flops (supernodal,
+256x256) against 3.4e8 for the dissection; one row or column of pixels separates the grid, so the
+separators are exact and need no graph partitioner. The result is exact (a direct
 solve), so there is no tolerance to tune: the beta = 90 weights span 1e-5..1, where iterative
 solvers need residuals of ~1e-7 for an error of 1e-4 (shared/notes/facts.md).
 """
@@ -29,6 +33,7 @@ from scipy.sparse.linalg import splu
 F64 = NDArray[np.float64]
 Sink = Literal["all", "mid", "min"]
 Method = Literal["cholmod", "splu"]
+Ordering = Literal["nd", "amd"]
 
 EDGE_EPS = 1e-5
 """Added to every edge weight (the MATLAB code's epsilon): keeps the Laplacian positive definite
@@ -84,9 +89,14 @@ class ConfidenceMap:
     """Confidence maps of a stream of images of one shape; reuses the graph and the symbolic
     factorisation while the image shape and the sink set stay the same."""
 
-    def __init__(self, params: ConfidenceParams = ConfidenceParams(), method: Method = "cholmod") -> None:
+    def __init__(self, params: ConfidenceParams = ConfidenceParams(), method: Method = "cholmod",
+                 ordering: Ordering = "nd") -> None:
+        if ordering not in ("nd", "amd"):
+            raise ValueError(f"ordering must be 'nd' (grid nested dissection) or 'amd' (CHOLMOD's own), "
+                             f"got {ordering!r}")
         self.params = params
         self.method = method
+        self.ordering = ordering
         self._key: tuple[tuple[int, int], bytes] | None = None
 
     def __call__(self, image: NDArray[np.generic], sink_mask: NDArray[np.bool_] | None = None) -> NDArray[np.float32]:
@@ -94,6 +104,10 @@ class ConfidenceMap:
 
         ``sink_mask`` (same shape, True = sink) replaces ``params.sink``; first-row pixels stay sources.
         """
+        return self.map64(image, sink_mask).astype(np.float32)
+
+    def map64(self, image: NDArray[np.generic], sink_mask: NDArray[np.bool_] | None = None) -> F64:
+        """The map as the solver's float64 (what orderings are compared on, below float32's 6e-8)."""
         img = check_image(image)
         if sink_mask is not None:
             mask = np.asarray(sink_mask, dtype=bool)
@@ -151,36 +165,66 @@ class ConfidenceMap:
         self._order = ids.data.astype(np.intp) - 1
         self._pattern = ids
         self._m = m
+        # One gather turns [-w (all edges), degree (all pixels)] into the CSC data of that triangle.
+        entry = np.concatenate([self._inner, self._a.size + unknown])
+        self._take = entry[self._order]
         if self.method == "cholmod":
             import cvxopt
             import cvxopt.cholmod as cholmod
 
-            cholmod.options["supernodal"] = 2
-            cholmod.options["postorder"] = True
             self._sp = cvxopt.spmatrix(ids.data.tolist(), ids.indices.tolist(),
                                        np.repeat(np.arange(m), np.diff(ids.indptr)).tolist(), (m, m))
-            self._symbolic = cholmod.symbolic(self._sp, uplo="L")
+            perm = None
+            if self.ordering == "nd":
+                pixel_order = grid_nested_dissection(rows, cols)
+                perm = cvxopt.matrix(number[pixel_order][number[pixel_order] >= 0].tolist())
+            saved = dict(cholmod.options)
+            # nmethods 1: take the given ordering as it is (0 would let CHOLMOD compare it with AMD).
+            cholmod.options.update(supernodal=2, postorder=True, nmethods=1 if perm is not None else 0)
+            try:
+                self._symbolic = (cholmod.symbolic(self._sp, uplo="L") if perm is None
+                                  else cholmod.symbolic(self._sp, p=perm, uplo="L"))
+            finally:
+                cholmod.options.clear()
+                cholmod.options.update(saved)
 
     # -- per frame -------------------------------------------------------------------------------
 
     def edge_weights(self, img: F64) -> F64:
         """Random-walk weights of the graph's edges (vertical ones first)."""
         lo, hi = img.min(), img.max()
-        f = ((img - lo) / (hi - lo + _EPS) * self._depth_weight).ravel()
-        s = np.abs(f[self._a] - f[self._b])
+        f = (img - lo) / (hi - lo + _EPS) * self._depth_weight
+        s = np.empty(self._a.size)
+        at = 0
+        for first, second in EDGE_SLICES:  # slices of the image: no gather over the edge list
+            size = f[first].size
+            np.subtract(f[first], f[second], out=s[at:at + size].reshape(f[first].shape))
+            at += size
+        np.abs(s, out=s)
         s /= s.max() + _EPS  # the minimum is 0: MATLAB's vector includes the Laplacian's zero diagonal
         s[self._n_vertical:] += self.params.gamma
         s /= s.max() + _EPS
-        w: F64 = np.exp(-self.params.beta * s)
+        s *= -self.params.beta
+        w: F64 = np.exp(s, out=s)
         w += EDGE_EPS
         return w
 
-    def _solve(self, img: F64) -> NDArray[np.float32]:
+    def _degree(self, w: F64, shape: tuple[int, int]) -> F64:
+        """Sum of the weights of each pixel's edges, by the same slices as the weights."""
+        degree = np.zeros(shape)
+        at = 0
+        for first, second in EDGE_SLICES:
+            part = degree[first]
+            wp = w[at:at + part.size].reshape(part.shape)
+            degree[first] += wp
+            degree[second] += wp
+            at += part.size
+        return degree.ravel()
+
+    def _solve(self, img: F64) -> F64:
         w = self.edge_weights(img)
         n = img.size
-        degree = np.bincount(self._a, w, n) + np.bincount(self._b, w, n)
-        values = np.concatenate([-w[self._inner], degree[self._unknown]])
-        data = values[self._order]
+        data = np.concatenate([-w, self._degree(w, img.shape)])[self._take]
         ea, ia, eb, ib = self._rhs_edges
         rhs = np.bincount(ia, w[ea], self._m) + np.bincount(ib, w[eb], self._m)
         if self.method == "cholmod":
@@ -199,11 +243,48 @@ class ConfidenceMap:
         out = np.zeros(n)
         out[self._source_nodes] = 1.0
         out[self._unknown] = x
-        return np.clip(out, 0.0, 1.0).reshape(img.shape).astype(np.float32)
+        return np.clip(out, 0.0, 1.0).reshape(img.shape)
 
 
 def confidence_map(image: NDArray[np.generic], alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05,
                    sink: Sink = "all", sink_mask: NDArray[np.bool_] | None = None,
-                   method: Method = "cholmod") -> NDArray[np.float32]:
+                   method: Method = "cholmod", ordering: Ordering = "nd") -> NDArray[np.float32]:
     """One image's confidence map (see ConfidenceMap; use that class for a stream)."""
-    return ConfidenceMap(ConfidenceParams(alpha, beta, gamma, sink), method)(image, sink_mask)
+    return ConfidenceMap(ConfidenceParams(alpha, beta, gamma, sink), method, ordering)(image, sink_mask)
+
+
+Slices = tuple[tuple[slice, slice], tuple[slice, slice]]
+EDGE_SLICES: list[Slices] = [
+    ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),  # vertical
+    ((slice(None), slice(None, -1)), (slice(None), slice(1, None))),  # horizontal
+    ((slice(None, -1), slice(None, -1)), (slice(1, None), slice(1, None))),  # diagonal
+    ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1))),  # anti-diagonal
+]
+"""The edge families as pairs of image slices, in the order of ``ConfidenceMap._a`` / ``_b``."""
+
+
+def grid_nested_dissection(rows: int, cols: int, leaf: int = 2) -> NDArray[np.intp]:
+    """A fill-reducing elimination order of the pixels (row-major numbers) of a rows x cols
+    8-neighbour grid: cut the longer side with its middle row or column (which separates the
+    8-neighbour graph exactly), order both halves recursively, then the cut. Blocks of at most
+    ``leaf`` x ``leaf`` keep their natural order. Near-optimal fill for grids (George 1973)."""
+    if rows < 1 or cols < 1 or leaf < 1:
+        raise ValueError(f"grid needs rows, cols and leaf >= 1, got {rows}, {cols}, {leaf}")
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    parts: list[NDArray[np.intp]] = []
+    stack: list[tuple[int, int, int, int, bool]] = [(0, rows, 0, cols, False)]
+    while stack:  # explicit stack: post-order (first half, second half, separator)
+        r0, r1, c0, c1, emit = stack.pop()
+        h, w = r1 - r0, c1 - c0
+        if h <= 0 or w <= 0:
+            continue
+        if emit or (h <= leaf and w <= leaf):
+            parts.append(idx[r0:r1, c0:c1].ravel())
+            continue
+        if h >= w:
+            mid = (r0 + r1) // 2
+            stack += [(mid, mid + 1, c0, c1, True), (mid + 1, r1, c0, c1, False), (r0, mid, c0, c1, False)]
+        else:
+            mid = (c0 + c1) // 2
+            stack += [(r0, r1, mid, mid + 1, True), (r0, r1, mid + 1, c1, False), (r0, r1, c0, mid, False)]
+    return np.concatenate(parts)
