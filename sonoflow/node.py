@@ -3,7 +3,8 @@
 Started by the launcher (or a compose service) as ``python -m sonoflow.node FLOW --operator ID
 --connect ENDPOINT``. Subscriber callbacks only queue raw bytes; decoding, the operator and
 publishing run on the main thread, in the order the stamp merge releases messages (in wall time,
-an operator without timers handles samples on Zenoh's thread instead, to save a thread hop).
+an operator without timers or inputs of a set ``queue_size`` handles samples on Zenoh's thread
+instead, to save a thread hop).
 
 In sim time the node acknowledges what its operator handled on each input, and its publishers
 wait for their consumers' acknowledgements (``transport.FlowControl``): the flow runs as fast as
@@ -31,7 +32,7 @@ from typing import Any
 import zenoh
 
 from sonoflow.errors import MessageError, SonoflowError
-from sonoflow.flow import Flow, OperatorSpec, load_flow
+from sonoflow.flow import DEFAULT_QUEUE_SIZE, Flow, OperatorSpec, load_flow
 from sonoflow.host import Output, SourceRunner, host_for
 from sonoflow.messages import decode
 from sonoflow.operator import Source
@@ -263,12 +264,21 @@ class Node:
             id=self.spec.id, state=self.state, instance=self.instance,
             received=sum(self.in_by_port.values()), emitted=sum(self.out_by_port.values()),
             in_by_port=self.in_by_port, out_by_port=self.out_by_port,
-            missed=sum(self.gaps.missed.values()),
+            missed=self._transport_missed(),
             dropped_by_key={q.key: q.dropped for q in self.inbox.ports.values() if q.dropped},
             undecodable=self.undecodable, waiting_for=self.waiting_for, error=error,
             shm=self.shm.stats.as_dict(), fields=self.host.status_fields(),
         )
         self._status_pub.put(status.encode())
+
+    def _transport_missed(self) -> int:
+        """Sequence gaps less what this node's own input queues dropped: a dropped message is a gap
+        in what the operator handled too, but it is counted once, in ``dropped_by_key``. Exact
+        once the queues are drained (at the end); a drop is counted before its gap shows."""
+        dropped: dict[str, int] = {}
+        for q in self.inbox.ports.values():
+            dropped[q.key] = dropped.get(q.key, 0) + q.dropped
+        return sum(max(0, n - dropped.get(key, 0)) for key, n in self.gaps.missed.items())
 
     # -- lifecycle --------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -331,7 +341,7 @@ class Node:
         try:
             if self.sim:
                 self._run_sim(stop_event)
-            elif self.timers.periods_ns:
+            elif self.timers.periods_ns or self._sized_inputs():
                 self._run_with_timers(stop_event)
             else:
                 self._run_inline(stop_event)
@@ -481,6 +491,13 @@ class Node:
                 self.inbox.handler = None
         if failure:
             raise failure[0]
+
+    def _sized_inputs(self) -> list[str]:
+        """Wall time: data inputs with a ``queue_size`` of their own. Inline handling cannot bound
+        them: behind a busy handler zenoh-python's callback thread queues without limit, so a 10 Hz
+        consumer of 30 Hz frames with ``queue_size: 1`` saw every frame, ever later
+        (sonoflow/faults/load.py). Their samples take the main thread's bounded queues instead."""
+        return [p for p in self.consumed if self.spec.inputs[p].queue_size != DEFAULT_QUEUE_SIZE]
 
     def _run_with_timers(self, stop_event: threading.Event) -> None:
         """Ticks fire on the wall clock; data late by more than LATENESS_NS no longer holds them
