@@ -63,10 +63,14 @@ def _ros1_time_in_schemas() -> bool:
 
 def _plain(value: Any) -> Any:
     """A decoded message (rosbags dataclass or mcap_ros2 namespace) as nested plain Python values."""
-    if isinstance(value, np.ndarray | bytes | bytearray | memoryview | list | tuple):
-        seq = value.tolist() if isinstance(value, np.ndarray) else list(bytes(value)) if isinstance(
-            value, bytes | bytearray | memoryview) else list(value)
-        return [_plain(v) for v in seq]
+    # Numbers and bytes become lists of Python ints and floats in C (tolist, list(bytes)): walking an
+    # image's 131 072 elements one by one here took most of a minute per recording.
+    if isinstance(value, np.ndarray) and value.dtype != object:
+        return value.tolist()
+    if isinstance(value, bytes | bytearray | memoryview):
+        return list(bytes(value))
+    if isinstance(value, np.ndarray | list | tuple):
+        return [_plain(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
     if isinstance(value, SimpleNamespace):  # mcap_ros2's generated classes keep their fields in __slots__
         return {k: _plain(getattr(value, k)) for k in value.__slots__}
     fields = getattr(value, "__dataclass_fields__", None)
