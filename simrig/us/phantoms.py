@@ -146,42 +146,73 @@ TABLE_8_1: dict[str, tuple[float, float, float]] = {
 CH8_PHANTOM, CH8_WATER, CH8_SOFT = len(TISSUES), len(TISSUES) + 1, len(TISSUES) + 2
 
 
-def ch8_tissues() -> tuple[Tissue, ...]:
+#: Scatter of the water-like medium relative to the soft-tissue-like one (amplitude, -20 dB).
+#: The seed's simulation speckles every medium ("a generative model to simulate speckle", ch. 8.3.1):
+#: its water rows (Table 8.2) reach coverage 0.75-0.97 and need tissue signal under the phantoms,
+#: where an anechoic medium leaves a random walk nothing but depth (0.32-0.72 here before). A real
+#: tank is anechoic (``ch8_tissues(water_scatter=0.0)``), as Table 8.3's robot run (coverage 0.43).
+CH8_WATER_SCATTER = 0.1
+
+
+def ch8_tissues(water_scatter: float = CH8_WATER_SCATTER) -> tuple[Tissue, ...]:
     """The standard tissue table plus the three materials of seed Table 8.1.
 
     The phantom material is "highly reflective, comparable with bone" (ch. 8.3.1): a bone
-    (``is_bone``: its surface is specular, it shadows).  Water has no scatterers (anechoic);
+    (``is_bone``: its surface is specular, it shadows).  The water-like medium scatters
+    ``water_scatter`` times as strongly as the soft-tissue-like one (:data:`CH8_WATER_SCATTER`);
     the soft-tissue-like medium scatters like muscle without fibres."""
+    if not 0.0 <= water_scatter <= 1.0:
+        raise ValueError(f"water_scatter is an amplitude relative to soft tissue in [0, 1], got {water_scatter}")
     z, c, a = TABLE_8_1["phantom"]
     phantom = Tissue("ch8_phantom", z, c, a, 5000.0, 1.0, is_bone=True)
     z, c, a = TABLE_8_1["water"]
-    water = Tissue("ch8_water", z, c, a, 0.0, 0.0)
+    water = Tissue("ch8_water", z, c, a, 5000.0 if water_scatter > 0 else 0.0, water_scatter, (1e-4, 1e-4, 1e-4))
     z, c, a = TABLE_8_1["soft_tissue"]
     soft = Tissue("ch8_soft_tissue", z, c, a, 5000.0, 1.0, (1e-4, 1e-4, 1e-4))
     return (*TISSUES, phantom, water, soft)
 
 
+def shadow_loss_db(thickness_m: float, material: str = "phantom", medium: str = "soft_tissue",
+                   f_mhz: float = 2.0) -> float:
+    """Two-way echo loss behind a layer of ``material`` in ``medium`` (Table 8.1): attenuation both
+    ways plus the amplitude transmission ``1 - R`` of its two faces, each passed down and back.
+    Why: a layer shadows only if this exceeds the speckle's distance from the display floor."""
+    z1, _, _ = TABLE_8_1[medium]
+    z2, _, a = TABLE_8_1[material]
+    r = ((z2 - z1) / (z2 + z1)) ** 2
+    return 2.0 * a * f_mhz * thickness_m * 100.0 - 2.0 * 20.0 * math.log10(1.0 - r)
+
+
 #: The four phantoms of seed Fig. 8.1, as rotated blocks of the phantom material (metres, the
-#: surface at z = 0, y along the sweep).  The figure gives shapes, not sizes: these fit the
-#: planner's 8 x 10 x 6 voxel volume under a 32.5 mm probe at 10 cm depth.
+#: surface at z = 0, y along the sweep, x along the array).  The figure gives shapes, not sizes:
+#: these fit the planner's 8 x 10 x 6 voxel volume (32 x 40 x 60 mm) under the 32.5 mm probe.
+#: Why these sizes: the seed's Table 8.2 finds the intensity under its plates and beams (5-15) as
+#: low as under its square (21), i.e. full shadows. Under Table 8.1 a layer loses
+#: ``shadow_loss_db``: 3 mm of it 16.6 dB (a grey speckle, not a shadow, at the 50-72 dB display
+#: range), 6 mm 26 dB (the speckle mean goes below the display floor). And the beams run along
+#: the array (x), across the sweep: the seed's tilt (about the array axis) lets a plane pass under
+#: a beam only then (along the sweep a beam lies in every tilted plane), and a beam along the
+#: image at 2 MHz casts a full-width shadow, where one across it (5 mm, at a lateral beam width of
+#: about 3 mm) is filled from the sides.
 CH8_PHANTOMS: dict[str, tuple[PhantomPrimitive, ...]] = {
     "square": (PhantomPrimitive(CH8_PHANTOM, (0.0, 0.0, -0.040), (0.010, 0.010, 0.010)),),
     "two_plates": (
-        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.012, -0.030), (0.014, 0.008, 0.0015)),
-        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.012, -0.050), (0.014, 0.008, 0.0015)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.012, -0.030), (0.014, 0.008, 0.003)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.012, -0.050), (0.014, 0.008, 0.003)),
     ),
     "parallel_beams": (
-        PhantomPrimitive(CH8_PHANTOM, (-0.007, 0.0, -0.035), (0.0025, 0.030, 0.0025)),
-        PhantomPrimitive(CH8_PHANTOM, (0.007, 0.0, -0.035), (0.0025, 0.030, 0.0025)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.010, -0.035), (0.030, 0.003, 0.003)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.010, -0.035), (0.030, 0.003, 0.003)),
     ),
     "non_parallel_beams": (
-        PhantomPrimitive(CH8_PHANTOM, (-0.007, 0.0, -0.035), (0.0025, 0.030, 0.0025), (12.0, 0.0, 0.0)),
-        PhantomPrimitive(CH8_PHANTOM, (0.007, 0.0, -0.045), (0.0025, 0.030, 0.0025), (-12.0, 0.0, 10.0)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.010, -0.035), (0.030, 0.003, 0.003), (12.0, 0.0, 0.0)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.010, -0.045), (0.030, 0.003, 0.003), (-12.0, 8.0, 0.0)),
     ),
 }
 
 
-def ch8_phantom(name: str, medium: str = "soft_tissue", *, speckle_seed: int = 0) -> Phantom:
+def ch8_phantom(name: str, medium: str = "soft_tissue", *, speckle_seed: int = 0,
+                water_scatter: float = CH8_WATER_SCATTER) -> Phantom:
     """One of seed Fig. 8.1's phantoms (:data:`CH8_PHANTOMS`) in water or the soft-tissue-like
     medium of Table 8.1 (rigid: a phantom does not compress)."""
     if name not in CH8_PHANTOMS:
@@ -190,5 +221,5 @@ def ch8_phantom(name: str, medium: str = "soft_tissue", *, speckle_seed: int = 0
     if background is None:
         raise ValueError(f"medium {medium!r}: 'water' or 'soft_tissue'")
     return Phantom(
-        background=background, boxes=CH8_PHANTOMS[name], tissues=ch8_tissues(), speckle_seed=speckle_seed
+        background=background, boxes=CH8_PHANTOMS[name], tissues=ch8_tissues(water_scatter), speckle_seed=speckle_seed
     )
