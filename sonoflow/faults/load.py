@@ -230,11 +230,35 @@ def process_name(argv: list[str]) -> str:
     return "process"
 
 
+def cpu_ns(pid: int) -> int | None:
+    """utime + stime of ``pid`` (clock-tick resolution), None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) * (1_000_000_000 // os.sysconf("SC_CLK_TCK"))
+
+
 @dataclass
 class ProcessTrack:
     name: str
     pid: int
     rss: list[tuple[float, int]] = field(default_factory=list)
+    cpu: list[tuple[float, int]] = field(default_factory=list)
+
+    def sample(self, now: float) -> None:
+        rss, cpu = rss_bytes(self.pid), cpu_ns(self.pid)
+        if rss is not None:
+            self.rss.append((now, rss))
+        if cpu is not None:
+            self.cpu.append((now, cpu))
+
+    def cpu_pct(self, t_a: float, t_b: float) -> float:
+        """% of one core between t_a and t_b."""
+        inside = [c for c in self.cpu if t_a <= c[0] <= t_b]
+        if len(inside) < 2 or inside[-1][0] <= inside[0][0]:
+            return float("nan")
+        return (inside[-1][1] - inside[0][1]) / 1e9 / (inside[-1][0] - inside[0][0]) * 100
 
 
 # ------------------------------------------------------------------------------------------------
@@ -253,10 +277,10 @@ class KeyFigures:
     """The same after the first WARMUP_S and outside the stall (and the second after it)."""
     stall_latency_ms: tuple[float, float, float]
     """Messages stamped while the recorder was stopped or in the second after."""
-    recorded: int
-    recorder_missed_meta: int | None
-    recorder_gaps: int
-    record_latency_ms: tuple[float, float, float]
+    recorded: int = 0
+    recorder_missed_meta: int | None = None
+    recorder_gaps: int = 0
+    record_latency_ms: tuple[float, float, float] = (float("nan"),) * 3
     """Stamp to the recorder's receive time (MCAP log time)."""
 
 
@@ -268,6 +292,8 @@ class LoadRun:
     keys: list[KeyFigures]
     processes: list[tuple[str, float, float, float]]
     """(process, RSS MB first third, last third, max)."""
+    cpu_pct: dict[str, float]
+    """Process -> % of one core over the load (before the stall)."""
     classifier: dict[str, Any]
     """Its final status: in, dropped, missed, and its own fields."""
     label_lag_frames: tuple[float, float, float]
@@ -281,6 +307,8 @@ class LoadRun:
     log_tail: str = ""
     traces: dict[str, KeyTrace] = field(default_factory=dict)
     """The probe's arrivals per key, for a closer look."""
+    rss_series: dict[str, list[tuple[float, int]]] = field(default_factory=dict)
+    """Process -> (seconds since the load started, RSS bytes) over the whole run."""
 
     def key(self, suffix: str) -> KeyFigures:
         return next(k for k in self.keys if k.key.endswith(suffix))
@@ -365,9 +393,7 @@ def run_load(seconds: float, *, stall_at_s: float | None, stall_s: float = STALL
                 for track in tracks.values():
                     if track.pid == stopped_pid:
                         continue  # /proc of a stopped process still reads, but keep the samples honest
-                    rss = rss_bytes(track.pid)
-                    if rss is not None:
-                        track.rss.append((now, rss))
+                    track.sample(now)
                 states = {op: probe.status(op).get("state") for op in ("rig", "camera")}
                 if t_running is None and all(s == "running" for s in states.values()):
                     t_running = now
@@ -404,6 +430,22 @@ def run_load(seconds: float, *, stall_at_s: float | None, stall_s: float = STALL
                         log.read_text(errors="replace")[-3000:])
 
 
+def key_latency(key: str, published: int, trace: KeyTrace, stall: tuple[float, float] | None) -> KeyFigures:
+    """The probe's figures of one key: counts, and latency over the run, steady and in the stall
+    (messages stamped from the stop to a second after the resume)."""
+    stamps = np.asarray(trace.stamp_ns, dtype=np.int64)
+    latency = np.asarray(trace.arrival_ns, dtype=np.int64) - stamps
+    if stall is None:
+        stalled = np.zeros(len(stamps), dtype=bool)
+    else:
+        stalled = (stamps >= int(stall[0] * 1e9)) & (stamps <= int((stall[1] + 1.0) * 1e9))
+    warm = stamps >= (int(stamps[0]) if stamps.size else 0) + int(WARMUP_S * 1e9)
+    return KeyFigures(key=key, published=published, probe_received=len(trace.sequence),
+                      probe_missed=sequence_gaps(trace.sequence, published), latency_ms=percentiles_ms(latency),
+                      steady_latency_ms=percentiles_ms(latency[warm & ~stalled]),
+                      stall_latency_ms=percentiles_ms(latency[stalled]))
+
+
 def _figures(seconds: float, stall_s: float, load_average: tuple[float, float, float], probe: Probe,
              tracks: dict[int, ProcessTrack], record: Path, namespace: str, window: tuple[float, float],
              stall: tuple[float, float] | None, exit_code: int, log_tail: str) -> LoadRun:
@@ -419,29 +461,23 @@ def _figures(seconds: float, stall_s: float, load_average: tuple[float, float, f
     for m in rec.messages(published):
         rec_seq.setdefault(m.key, []).append(m.sequence)
         rec_late.setdefault(m.key, []).append(m.log_time_ns - m.publish_time_ns)
-    stall_ns = None if stall is None else (int(stall[0] * 1e9), int((stall[1] + 1.0) * 1e9))
     keys = []
     for key, trace in probe.traces.items():
         pub = published.get(key, trace.ended_at or 0)
-        stamps = np.asarray(trace.stamp_ns, dtype=np.int64)
-        latency = np.asarray(trace.arrival_ns, dtype=np.int64) - stamps
-        stalled = (stamps >= stall_ns[0]) & (stamps <= stall_ns[1]) if stall_ns else np.zeros(len(stamps), bool)
-        warm = stamps >= (stamps[0] if stamps.size else 0) + int(WARMUP_S * 1e9)
-        keys.append(KeyFigures(
-            key=key, published=pub, probe_received=len(trace.sequence),
-            probe_missed=sequence_gaps(trace.sequence, pub), latency_ms=percentiles_ms(latency),
-            steady_latency_ms=percentiles_ms(latency[warm & ~stalled]),
-            stall_latency_ms=percentiles_ms(latency[stalled]),
-            recorded=len(rec_seq.get(key, [])), recorder_missed_meta=missed_meta.get(key),
-            recorder_gaps=sequence_gaps(rec_seq.get(key, []), pub),
-            record_latency_ms=percentiles_ms(np.asarray(rec_late.get(key, []), dtype=np.int64)),
-        ))
+        fig = key_latency(key, pub, trace, stall)
+        fig.recorded = len(rec_seq.get(key, []))
+        fig.recorder_missed_meta = missed_meta.get(key)
+        fig.recorder_gaps = sequence_gaps(rec_seq.get(key, []), pub)
+        fig.record_latency_ms = percentiles_ms(np.asarray(rec_late.get(key, []), dtype=np.int64))
+        keys.append(fig)
     t_a, t_b = window
     processes = []
+    cpu = {}
     for track in tracks.values():
         first, last = thirds_mb(track.rss, t_a, t_b)
         peak = max((r for _, r in track.rss), default=0) / 1e6
         processes.append((f"{track.name} ({track.pid})", first, last, peak))
+        cpu[f"{track.name} ({track.pid})"] = track.cpu_pct(t_a, t_b)
     label = probe.traces[f"{namespace}/classifier/label"]
     lag = (np.asarray(label.arrival_ns, dtype=float) - np.asarray(label.stamp_ns, dtype=float)) / FRAME_PERIOD_NS
     lag_p = (float(np.percentile(lag, 50)), float(np.percentile(lag, 99)), float(lag.max())) if lag.size else (
@@ -450,10 +486,12 @@ def _figures(seconds: float, stall_s: float, load_average: tuple[float, float, f
     thirds = (float(np.median(lag[:third])), float(np.median(lag[-third:]))) if lag.size >= 3 else (
         float("nan"),) * 2
     return LoadRun(seconds=seconds, stall_s=stall_s if stall else 0.0, load_average=load_average, keys=keys,
-                   processes=processes, classifier=statuses["classifier"], label_lag_frames=lag_p,
+                   processes=processes, cpu_pct=cpu, classifier=statuses["classifier"], label_lag_frames=lag_p,
                    label_lag_thirds=thirds, recorder_queue_max=probe.recorder_queue_max,
                    stall_window_s=stall, exit_code=exit_code, statuses=statuses, log_tail=log_tail,
-                   traces=probe.traces)
+                   traces=probe.traces,
+                   rss_series={f"{t.name} ({t.pid})": [(when - t_a, rss) for when, rss in t.rss]
+                               for t in tracks.values()})
 
 
 # ------------------------------------------------------------------------------------------------
