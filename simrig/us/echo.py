@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from simrig.patient import Tissue, TissueId
+from simrig.us import kernels
 from simrig.us._util import (
     ComplexArray,
     Float32Array,
@@ -90,11 +91,14 @@ def echo_amplitudes(props: ScanlineProperties, tissues: tuple[Tissue, ...], prob
     rows = props.side_rows
     n_lines = props.labels.shape[0]
     terms = (np.empty((2, n_lines), np.float32), np.empty(n_lines, np.float32), np.empty(n_lines, np.float32))
-    for sl in _line_blocks(n_lines):
-        _echo_block(
-            props.labels[sl], props.speckle[sl], props.first_bone[sl], weights[sl], tissues, probe, echo[sl], spec[sl],
-            None if rows is None else rows[:, sl], (terms[0][:, sl], terms[1][sl], terms[2][sl]),
-        )
+    if kernels.enabled():
+        _echo_frame(props, weights, tissues, probe, echo, spec, rows, terms)
+    else:
+        for sl in _line_blocks(n_lines):
+            _echo_block(
+                props.labels[sl], props.speckle[sl], props.first_bone[sl], weights[sl], tissues, probe, echo[sl],
+                spec[sl], None if rows is None else rows[:, sl], (terms[0][:, sl], terms[1][sl], terms[2][sl]),
+            )
     mix_side_slices(
         echo, spec, props.labels, props.speckle, props.first_bone, weights, rows, terms, tissues, _scatter_scale(probe)
     )
@@ -104,6 +108,34 @@ def echo_amplitudes(props: ScanlineProperties, tissues: tuple[Tissue, ...], prob
     echo[~props.coupled] = 0.0
     return echo
 
+
+
+def _echo_frame(
+    props: ScanlineProperties,
+    weights: Float32Array,
+    tissues: tuple[Tissue, ...],
+    probe: ProbeGeometry,
+    echo: ComplexArray,
+    spec: Float32Array,
+    rows: NDArray[np.intp] | None,
+    terms: tuple[Float32Array, Float32Array, Float32Array],
+) -> None:
+    """:func:`_echo_block` for all lines in one compiled pass (:func:`simrig.us.kernels.echo_frame`)."""
+    tab = _tables(tissues, probe)
+    labels = np.ascontiguousarray(props.labels)
+    spec_loss = np.empty(spec.shape, dtype=np.float32)
+    scale = np.empty(spec.shape, dtype=np.float32)
+    kernels.impl().echo_loss_exponent(labels, len(tissues), int(TissueId.GEL), tab.pair_step_fixed,
+                               np.float32(2.0**-_LOSS_BITS), spec_loss)
+    np.exp(spec_loss, out=spec_loss)
+    kernels.impl().echo_frame(
+        labels, np.ascontiguousarray(props.speckle), props.first_bone.astype(np.int64), weights, len(tissues),
+        int(TissueId.GEL), tab.pair_rho_t, spec_loss, _scatter_scale(probe), echo, spec, scale,
+    )
+    if rows is not None:
+        for t, part in zip(terms, side_terms(spec_loss, scale, props.labels, props.first_bone, rows, tissues, probe),
+                           strict=True):
+            t[...] = part
 
 
 def _echo_block(

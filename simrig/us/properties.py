@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -9,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from simrig.patient import SUPPORT_DEPTH_M, Tissue, TissueId
+from simrig.us import kernels
 from simrig.us._util import (
     BoolArray,
     ComplexArray,
@@ -23,7 +25,7 @@ from simrig.us.coupling import coupling_amplitude
 from simrig.us.elevation import side_slice_bone_depths_m, side_slice_points, side_slices
 from simrig.us.geometry import ProbeGeometry, _points, _sample_grid, _undeformed_samples, _world_lines
 from simrig.us.phantoms import Medium
-from simrig.us.speckle import _speckle
+from simrig.us.speckle import _amplitude_table, _speckle, _speckle_table
 from simrig.us.tables import _tables
 
 
@@ -296,20 +298,14 @@ def scanline_properties(
 
     labels = np.empty((n_lines, n_samples), dtype=np.int8)
     speckle = np.empty((n_lines, n_samples), dtype=np.complex64)
-    for sl, lab_s in zip(blocks, undeformed, strict=True):
-        _display_block(
-            medium,
-            probe,
-            origins[sl],
-            dirs[sl],
-            gap[sl],
-            support[sl],
-            indent[sl],
-            gel[sl],
-            lab_s,
-            labels[sl],
-            speckle[sl],
-        )
+    if kernels.enabled():
+        _display_frame(medium, probe, origins, dirs, gap, support, indent, gel, undeformed, labels, speckle)
+    else:
+        for sl, lab_s in zip(blocks, undeformed, strict=True):
+            _display_block(
+                medium, probe, origins[sl], dirs[sl], gap[sl], support[sl], indent[sl], gel[sl], lab_s,
+                labels[sl], speckle[sl],
+            )
     labels[~coupled] = TissueId.AIR
     speckle[~coupled] = 0.0
     first = first_bone_index(labels, medium.tissues)
@@ -317,6 +313,68 @@ def scanline_properties(
     coupling = line_coupling(medium, origins, dirs, gel, force_n, probe)
     return ScanlineProperties(labels, speckle, coupled, gap, support, indent, gel, first, True, rows, coupling)
 
+
+
+def _seed32(seed: int) -> np.uint64:
+    """The 32 bits of a seed that :func:`simrig.us.speckle._hash32` mixes in."""
+    return np.uint64((seed ^ (seed >> 32)) & 0xFFFFFFFF)
+
+
+def _display_frame(
+    medium: Medium,
+    probe: ProbeGeometry,
+    origins: FloatArray,
+    dirs: FloatArray,
+    gap: FloatArray,
+    support: FloatArray,
+    indent: FloatArray,
+    gel: FloatArray,
+    undeformed: list[LabelArray],
+    labels: LabelArray,
+    speckle: ComplexArray,
+) -> None:
+    """:func:`_display_block` for all lines in one compiled pass (:func:`simrig.us.kernels.display_frame`)."""
+    du = probe.sample_spacing_m
+    tab = _tables(medium.tissues, probe)
+    steps = _sample_grid(probe)[0]
+    sup32, ind32, gel32 = (np.ascontiguousarray(v, dtype=np.float32) for v in (support, indent, gel))
+    lab_s = np.ascontiguousarray(np.concatenate(undeformed, axis=0))
+    # The deepest undeformed sample read is the last physical one's (the map is monotone).
+    deepest = _compress(steps[-1:][None, :] - gel32[:, None], sup32[:, None], ind32[:, None])
+    need = int(np.floor(deepest * np.float32(1.0 / du)).max()) + 1
+    if need > lab_s.shape[1]:
+        extra = (np.arange(lab_s.shape[1], need) + 0.5) * du
+        deeper = medium.tissue_labels_xyz(*_points(origins, dirs, gap[:, None] + extra[None, :]))
+        deeper = _checked_labels(np.asarray(deeper, dtype=np.int8), medium.tissues, "medium.tissue_labels_xyz")
+        lab_s = np.ascontiguousarray(np.concatenate([lab_s, deeper], axis=1))
+    one = 1 << tab.tof_bits
+    seed = medium.speckle_seed
+    fascicle = bool(tab.fascicle_sigma.any())
+    n_labels = len(medium.tissues)
+    striated = (np.full(n_labels, tab.striated_inv_cell, dtype=np.float32) if tab.striated_inv_cell is not None
+                else np.ascontiguousarray(tab.inv_fascicle))
+    amp = (_amplitude_table(medium.tissues, probe, seed) if fascicle else tab.strength[:, None])
+    o32, u32 = np.ascontiguousarray(origins, dtype=np.float32), np.ascontiguousarray(dirs, dtype=np.float32)
+    shape = labels.shape
+    x, y, z = (np.empty(shape, dtype=np.float32) for _ in range(3))
+    keep = np.empty(shape, dtype=bool)
+    kernels.impl().display_points(
+        steps, gel32, sup32, ind32, lab_s, int(TissueId.GEL), np.float32(1.0 / du), du, tab.slowness_fixed,
+        tab.tof_bits, one - 1 - round(1e-9 * one), 2.0**-tab.tof_bits, tab.speed_ratio, gap, o32, u32,
+        labels, x, y, z, keep,
+    )
+    # The fibres' waviness phase and its sin as in speckle._fascicle_bucket (numpy's float32 sin).
+    if fascicle:
+        wave = y * np.float32(2.0 * math.pi / 0.023)
+        wave += x * np.float32(140.0)
+        np.sin(wave, out=wave)
+    else:
+        wave = x
+    kernels.impl().speckle_points(
+        x, y, z, labels, keep, tab.occupancy_u16, np.ascontiguousarray(tab.inv_cell), _speckle_table(seed),
+        _seed32(seed), fascicle, wave, striated, np.ascontiguousarray(amp, dtype=np.float32),
+        _seed32(seed ^ 0x5A5A5A5A), speckle,
+    )
 
 
 def _display_block(

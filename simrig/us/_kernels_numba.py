@@ -1,0 +1,245 @@
+"""The numba kernels of :mod:`simrig.us.kernels` (imported on first use: numba takes a while to load)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+
+def _jit(fn: Any) -> Any:
+    # No fastmath: no reassociation or fused multiply-add, so the numpy path's rounding.
+    return njit(cache=True, nogil=True, fastmath=False, error_model="numpy")(fn)
+
+
+_U32 = np.uint64(0xFFFFFFFF)
+_P0 = np.uint64(0x9E3779B1)
+_P1 = np.uint64(0x85EBCA77)
+_P2 = np.uint64(0xC2B2AE3D)
+_M1 = np.uint64(0x2C1B3C6D)
+_M2 = np.uint64(0x297A2D39)
+
+
+@_jit
+def _hash32(ix: np.uint64, iy: np.uint64, iz: np.uint64, seed32: np.uint64) -> np.uint64:  # pragma: no cover
+    """:func:`simrig.us.speckle._hash32` of one point, in uint64 masked to 32 bits."""
+    h = (ix * _P0) & _U32
+    h ^= (iy * _P1) & _U32
+    h ^= (iz * _P2) & _U32
+    h ^= seed32
+    h ^= h >> np.uint64(15)
+    h = (h * _M1) & _U32
+    h ^= h >> np.uint64(12)
+    h = (h * _M2) & _U32
+    h ^= h >> np.uint64(15)
+    return h
+
+
+@_jit
+def _cell(coord: np.float32, inv: np.float32, offset: np.float32) -> np.uint64:  # pragma: no cover
+    """The lattice index of ``coord`` as the numpy path takes it: ``int32(coord * inv + 2**16)``
+    seen as uint32."""
+    scaled = coord * inv
+    scaled += offset
+    return np.uint64(np.int64(np.int32(scaled)) & np.int64(0xFFFFFFFF))
+
+
+@_jit
+def display_points(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    steps: np.ndarray,  # float32 (n_phys,): physical path below the face per physical sample
+    gel32: np.ndarray,  # float32 (lines,)
+    sup32: np.ndarray,  # float32 (lines,)
+    ind32: np.ndarray,  # float32 (lines,)
+    lab_s: np.ndarray,  # int8 (lines, n_und): undeformed tissue along each line
+    gel_label: int,
+    inv_du32: np.float32,
+    du: float,
+    slowness_fixed: np.ndarray,  # int64 per label
+    tof_bits: int,
+    bias: int,  # 2**tof_bits - 1 - round(1e-9 * 2**tof_bits): arrival rounded up, less 1e-9 samples
+    scale_tof: float,  # 2**-tof_bits
+    speed_ratio: np.ndarray,  # float64 per label
+    gap: np.ndarray,  # float64 (lines,)
+    o32: np.ndarray,  # float32 (lines, 3)
+    u32: np.ndarray,  # float32 (lines, 3)
+    labels: np.ndarray,  # out int8 (lines, n_samples)
+    x: np.ndarray,  # out float32 (lines, n_samples): undeformed tissue coordinate shown ...
+    y: np.ndarray,  # out float32
+    z: np.ndarray,  # out float32
+    keep: np.ndarray,  # out bool (lines, n_samples): ... and whether it is below the skin
+) -> None:
+    """:func:`simrig.us.properties._display_block` up to the scatter, for every line: the tissue
+    shown at each display sample and the undeformed point it comes from."""
+    n_lines, n_samples = labels.shape
+    n_phys = steps.size
+    lab_r = np.empty(n_phys, dtype=np.int8)
+    arrival = np.empty(n_phys, dtype=np.int64)
+    bins = np.empty(n_phys, dtype=np.int64)
+    for line in range(n_lines):
+        sup = sup32[line]
+        ind = ind32[line]
+        gel = gel32[line]
+        knee = sup - ind
+        ratio = sup / knee
+        # Physical path -> undeformed sample -> tissue; time of flight as an integer prefix sum.
+        acc = np.int64(0)
+        for j in range(n_phys):
+            t = steps[j] - gel
+            s = t * ratio if t < knee else t + ind
+            if s < np.float32(0.0):
+                lab = np.int8(gel_label)
+            else:
+                k = np.float32(np.floor(s * inv_du32))
+                lab = lab_s[line, np.int64(k)]
+            lab_r[j] = lab
+            arrival[j] = acc
+            b = (acc + bias) >> np.int64(tof_bits)
+            bins[j] = b if b < n_samples else n_samples
+            acc += slowness_fixed[lab]
+        o_x, o_y, o_z = o32[line, 0], o32[line, 1], o32[line, 2]
+        u_x, u_y, u_z = u32[line, 0], u32[line, 1], u32[line, 2]
+        g = gap[line]
+        j = 0
+        for i in range(n_samples):
+            # The last physical sample arriving by display sample i (bins are non-decreasing).
+            while j + 1 < n_phys and bins[j + 1] <= i:
+                j += 1
+            lab = lab_r[j]
+            labels[line, i] = lab
+            frac = arrival[j] * scale_tof
+            frac = float(i) - frac
+            frac *= speed_ratio[lab]
+            frac += float(j)
+            frac *= du
+            t_phys = np.float32(frac)
+            t_phys -= gel
+            s = t_phys * ratio if t_phys < knee else t_phys + ind
+            d32 = np.float32(g + np.float64(s))
+            x[line, i] = o_x + d32 * u_x
+            y[line, i] = o_y + d32 * u_y
+            z[line, i] = o_z + d32 * u_z
+            keep[line, i] = t_phys >= np.float32(0.0)
+
+
+@_jit
+def speckle_points(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    x: np.ndarray,  # float32 (lines, n)
+    y: np.ndarray,  # float32 (lines, n)
+    z: np.ndarray,  # float32 (lines, n)
+    labels: np.ndarray,  # int8 (lines, n)
+    keep: np.ndarray,  # bool (lines, n): scatter only here
+    occupancy: np.ndarray,  # uint32 per label
+    inv_cell: np.ndarray,  # float32 (3, labels)
+    speckle_table: np.ndarray,  # complex64 (2**16,)
+    seed32: np.uint64,
+    fascicle: bool,
+    sin_wave: np.ndarray,  # float32 (lines, n): sin of the fibres' waviness phase (numpy's sin)
+    striated_inv: np.ndarray,  # float32 per label: 1 / fascicle cell
+    amp_table: np.ndarray,  # float32 (labels, 256) if fascicle, else strength (labels, 1)
+    fseed32: np.uint64,
+    speckle: np.ndarray,  # out complex64 (lines, n)
+) -> None:
+    """:func:`simrig.us.speckle._speckle` (with ``keep``) for every sample of a frame."""
+    n_lines, n = labels.shape
+    offset = np.float32(65536.0)
+    f4e4 = np.float32(4e-4)
+    f007 = np.float32(0.07)
+    for line in range(n_lines):
+        for i in range(n):
+            lab = labels[line, i]
+            xv, yv, zv = x[line, i], y[line, i], z[line, i]
+            h = _hash32(
+                _cell(xv, inv_cell[0, lab], offset), _cell(yv, inv_cell[1, lab], offset),
+                _cell(zv, inv_cell[2, lab], offset), seed32,
+            )
+            value = speckle_table[h >> np.uint64(16)]
+            occupied = (h & np.uint64(0xFFFF)) < np.uint64(occupancy[lab]) and keep[line, i]
+            if fascicle:
+                inv_f = striated_inv[lab]
+                wave = sin_wave[line, i] * f4e4
+                wave += zv
+                wave += f007 * yv
+                column = xv * inv_f
+                column += offset
+                column = np.float32(np.floor(column))
+                # The numpy path's brick stagger is ``golden - np.floor(golden, out=golden)``,
+                # which floors ``golden`` in place before the subtraction: always 0.  Kept so
+                # (the same images); see the report of issue 9's speed work.
+                wave *= inv_f
+                wave += offset
+                fz = np.uint64(np.int64(np.int32(wave)) & np.int64(0xFFFFFFFF))
+                fx = np.uint64(np.int64(np.int32(column)) & np.int64(0xFFFFFFFF))
+                bucket = _hash32(fx, np.uint64(0), fz, fseed32) >> np.uint64(24)
+                amp = amp_table[lab, bucket]
+            else:
+                amp = amp_table[lab, 0]
+            if not occupied:
+                amp = np.float32(0.0)
+            # numpy's complex64 times float32: (a + bi)(c + 0i), signs of zeros included.
+            a, b = value.real, value.imag
+            zero = np.float32(0.0)
+            speckle[line, i] = np.complex64(complex(a * amp - b * zero, a * zero + b * amp))
+
+
+@_jit
+def echo_loss_exponent(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    labels: np.ndarray,  # int8 (lines, n)
+    n_tissues: int,
+    gel_label: int,
+    pair_step_fixed: np.ndarray,  # int64 per pair
+    loss_unit: np.float32,  # 2**-_LOSS_BITS
+    exponent: np.ndarray,  # out float32 (lines, n): the log of the loss to reach each sample
+) -> None:
+    """The exact fixed-point sum of the losses above each sample, in nepers (float32).  Its
+    ``exp`` is left to numpy, whose float32 ``exp`` is not the C library's to the last bit."""
+    n_lines, n = labels.shape
+    for line in range(n_lines):
+        above = np.int64(0)
+        prev = np.int64(gel_label)
+        for i in range(n):
+            cur = np.int64(labels[line, i])
+            loss = np.float32(above)
+            loss *= loss_unit
+            exponent[line, i] = loss
+            above += pair_step_fixed[prev * n_tissues + cur]
+            prev = cur
+
+
+@_jit
+def echo_frame(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    labels: np.ndarray,  # int8 (lines, n)
+    speckle: np.ndarray,  # complex64 (lines, n)
+    first: np.ndarray,  # int64 (lines,)
+    weights: np.ndarray,  # float32 (lines,)
+    n_tissues: int,
+    gel_label: int,
+    pair_rho_t: np.ndarray,  # complex64 per pair
+    spec_loss: np.ndarray,  # float32 (lines, n): exp of echo_loss_exponent
+    scatter_scale: np.ndarray,  # float32 (n,)
+    echo: np.ndarray,  # out complex64 (lines, n)
+    spec: np.ndarray,  # out float32 (lines, n)
+    scale: np.ndarray,  # out float32 (lines, n)
+) -> None:
+    """:func:`simrig.us.echo._echo_block` for every line given the loss: the echo before
+    reverberation, its specular part, and the scatter factor that the side slices read."""
+    n_lines, n = labels.shape
+    for line in range(n_lines):
+        prev = np.int64(gel_label)
+        fb = first[line]
+        for i in range(n):
+            cur = np.int64(labels[line, i])
+            rt = pair_rho_t[prev * n_tissues + cur]
+            prev = cur
+            loss = spec_loss[line, i]
+            sp = rt.real * loss
+            if i == fb:
+                sp *= weights[line]
+            sc = rt.imag * loss
+            sc *= scatter_scale[i]
+            spec[line, i] = sp
+            scale[line, i] = sc
+            v = speckle[line, i]
+            re = v.real * sc
+            re += sp
+            echo[line, i] = np.complex64(complex(re, v.imag * sc))
