@@ -410,11 +410,32 @@ def print_report(results: list[tuple[str, load.LoadRun]]) -> None:
                   f" {_f(r.cpu_pct.get(proc, float('nan'))):>6}")
         print(f"{name:<9} {'all':<28} {'':>8} {'':>8} {'':>8} {'':>7}"
               f" {_f(sum(v for v in r.cpu_pct.values() if v == v)):>6}")
+    work = rig_work_us()
+    print(f"\n4. the rig's own work in-process (operator + stamp merge + encode, no transport): {work:.0f} us per"
+          f" 1 kHz tick = {work / 10:.1f} % of a core")
     for name, r in results:
         if r.statuses:
             problems = load.accounting_problems(r) + load.memory_problems(r) + load.latest_only_problems(r)
             print(f"\n{name}: accounting, memory and latest-only checks: {'; '.join(problems) or 'all hold'};"
                   f" recorder's largest backlog {r.recorder_queue_max}")
+
+
+def rig_work_us(ticks: int = 5000) -> float:
+    """The rig's own work per 1 kHz tick in-process, no transport: operator, stamp merge, encode."""
+    from sonoflow.flow import parse_flow
+    from sonoflow.host import host_for
+    from sonoflow.timers import tick
+
+    host = host_for(parse_flow(load.flow_text("x", duration_s=1e6)).operators["rig"], seed=7)
+    host.setup()
+    first = time.time_ns() // 1_000_000
+    t0 = time.perf_counter()
+    for i in range(ticks):
+        outputs = host.push("force_tick", tick(first + i, 1_000_000))
+        outputs += host.advance("command_tick", (first + i) * 1_000_000 + 500_000)
+        for _, msg in outputs:
+            encode(msg)
+    return (time.perf_counter() - t0) / ticks * 1e6
 
 
 def main(argv: list[str] | None = None) -> int:
