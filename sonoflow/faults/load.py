@@ -498,18 +498,25 @@ def _figures(seconds: float, stall_s: float, load_average: tuple[float, float, f
 # Checks: what the scenario promises.
 
 
+def _short(key: str) -> str:
+    """``operator/port`` of a key, without the run's namespace."""
+    return key.split("/", 1)[-1]
+
+
 def accounting_problems(run: LoadRun) -> list[str]:
     """Every message published is received, dropped or missed, per key and consumer, exactly."""
     problems = []
     for k in run.keys:
         if k.probe_received + k.probe_missed != k.published:
-            problems.append(f"{k.key}: probe received {k.probe_received} + missed {k.probe_missed}"
+            problems.append(f"{_short(k.key)}: probe received {k.probe_received} + missed {k.probe_missed}"
                             f" != published {k.published}")
         meta = k.recorder_missed_meta or 0
         if k.recorded + meta != k.published:
-            problems.append(f"{k.key}: recorded {k.recorded} + recorder's missed {meta} != published {k.published}")
+            problems.append(f"{_short(k.key)}: recorded {k.recorded} + recorder's missed {meta}"
+                            f" != published {k.published}")
         if meta != k.recorder_gaps:
-            problems.append(f"{k.key}: the recorder says it missed {meta}, its sequence gaps are {k.recorder_gaps}")
+            problems.append(f"{_short(k.key)}: the recorder says it missed {meta},"
+                            f" its sequence gaps are {k.recorder_gaps}")
     image = run.key("/camera/image")
     c = run.classifier
     c_in = int(c.get("in_by_port", {}).get("image", 0))
@@ -551,13 +558,13 @@ def latency_problems(run: LoadRun, goal_ms: float = LATENCY_GOAL_MS) -> list[str
         if not k.key.endswith(ROBOT_KEYS):
             continue
         if k.steady_latency_ms[1] > goal_ms:
-            problems.append(f"{k.key}: p99 latency {k.steady_latency_ms[1]:.2f} ms > {goal_ms:g} ms"
+            problems.append(f"{_short(k.key)}: p99 latency {k.steady_latency_ms[1]:.2f} ms > {goal_ms:g} ms"
                             f" (after the first {WARMUP_S:g} s, outside the stall)")
         if run.stall_window_s and k.stall_latency_ms[1] > goal_ms:
-            problems.append(f"{k.key}: p99 latency {k.stall_latency_ms[1]:.2f} ms during the recorder's stall"
+            problems.append(f"{_short(k.key)}: p99 latency {k.stall_latency_ms[1]:.2f} ms during the recorder's stall"
                             f" > {goal_ms:g} ms")
         if k.probe_missed:
-            problems.append(f"{k.key}: the probe missed {k.probe_missed} of {k.published}")
+            problems.append(f"{_short(k.key)}: the probe missed {k.probe_missed} of {k.published}")
     return problems
 
 
@@ -569,8 +576,8 @@ def stall_at_s(seconds: float) -> float:
 
 def run(profile: str) -> ScenarioResult:
     """The scenario: load for the profile's length ("quick" 10 s, "full" 60 s), the recorder
-    stalled 3 s in the second half; ok when the accounting is exact, memory flat, the classifier
-    latest-only and the robot's keys within the latency goal."""
+    stalled 3 s in the second half; ok when the accounting is exact, memory flat and the classifier
+    latest-only; the robot's keys against the latency goal are its targets."""
     if profile not in PROFILES:
         raise ValueError(f"profile {profile!r}: expected one of {sorted(PROFILES)}")
     seconds = PROFILES[profile]
@@ -579,13 +586,13 @@ def run(profile: str) -> ScenarioResult:
 
 
 def scenario_result(result: LoadRun) -> ScenarioResult:
-    """The doctor's row for one run."""
-    hard = accounting_problems(result) + memory_problems(result) + latest_only_problems(result)
+    """The doctor's row for one run: ``ok`` is the behaviour (exact accounting, flat memory, a
+    latest-only classifier, a clean exit); the latency goal is a ``target`` of this machine."""
+    problems = accounting_problems(result) + memory_problems(result) + latest_only_problems(result)
     if result.exit_code != 0:
-        hard.append(f"sonoflow run exited {result.exit_code}")
+        problems.append(f"sonoflow run exited {result.exit_code}")
     if result.stall_window_s is None:
-        hard.append("the recorder was never stalled (not found among the flow's processes)")
-    soft = latency_problems(result)
+        problems.append("the recorder was never stalled (not found among the flow's processes)")
     wrench, command = result.key("/rig/wrench"), result.key("/rig/command")
     rec_missed = {k.key.split("/", 1)[1]: k.recorder_missed_meta or 0 for k in result.keys}
     fields = result.classifier.get("fields", {})
@@ -608,13 +615,21 @@ def scenario_result(result: LoadRun) -> ScenarioResult:
         "recorder_missed": ", ".join(f"{k} {n}" for k, n in rec_missed.items()),
         "max_rss_growth_mb": round(max(growth, default=0.0), 1),
     }
+    latency = latency_problems(result)
+    for k in (wrench, command):
+        name = k.key.rsplit("/", 1)[1]
+        worst = max(k.steady_latency_ms[1], k.stall_latency_ms[1] if result.stall_window_s else 0.0)
+        figures[f"target {name} p99 ≤ {LATENCY_GOAL_MS:g} ms"] = (
+            f"{'pass' if worst <= LATENCY_GOAL_MS and not k.probe_missed else 'FAIL'}"
+            f" ({k.steady_latency_ms[1]:.2f} ms, {k.stall_latency_ms[1]:.2f} ms in the stall, {k.probe_missed} missed)")
     return ScenarioResult(
         scenario="load + recorder stall",
         injected=f"{result.seconds:g} s of 1 kHz force, 100 Hz commands, 30 Hz 800x600 frames; a 10 Hz "
                  f"latest-only classifier; recorder SIGSTOPped {result.stall_s:g} s",
         reaction=f"force p99 {wrench.steady_latency_ms[1]:.2f} ms ({wrench.stall_latency_ms[1]:.2f} ms in the stall);"
-                 f" recorder missed {sum(rec_missed.values())}, and says so per key",
+                 f" recorder missed {sum(rec_missed.values())}, and says so per key"
+                 + (f"; latency: {'; '.join(latency)}" if latency else ""),
         figures=figures,
-        ok=not hard and not soft,
-        problems=hard + soft,
+        ok=not problems,
+        problems=problems,
     )

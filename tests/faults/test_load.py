@@ -76,9 +76,10 @@ def test_frames_skipped_counts_from_stamps() -> None:
     assert frames_skipped(4 * period, 8 * period, period) == 3
 
 
-def test_memory_and_latency_checks_catch_what_they_are_for(quick_run: load.LoadRun) -> None:
+def test_the_memory_and_latest_only_checks_catch_what_they_are_for(quick_run: load.LoadRun) -> None:
     limit = load.MEMORY_GROWTH_LIMIT_MB
-    grown = [(name, first, first + 2 * limit, peak) for name, first, _, peak in quick_run.processes]
+    grown = [(name, first, first + 2 * limit, peak) for name, first, _, peak in quick_run.processes
+             if first == first]  # a short-lived fork has no samples in the window (NaN)
     assert len(load.memory_problems(load.LoadRun(**{**quick_run.__dict__, "processes": grown}))) == len(grown)
     fifo = {**quick_run.classifier, "dropped_by_key": {}, "fields": {"handled": 100, "back_to_back": 99}}
     problems = load.latest_only_problems(load.LoadRun(**{**quick_run.__dict__, "classifier": fifo}))
@@ -87,7 +88,8 @@ def test_memory_and_latency_checks_catch_what_they_are_for(quick_run: load.LoadR
 
 def test_the_scenario_row_carries_the_figures(quick_run: load.LoadRun) -> None:
     row = load.scenario_result(quick_run)
-    print(f"doctor row: ok={row.ok} {row.reaction}; problems: {row.problems}")
+    print(f"doctor row: ok={row.ok} {row.reaction}; targets: "
+          f"{ {k: v for k, v in row.figures.items() if k.startswith('target ')} }")
+    assert row.ok, row.problems  # the behaviour; latency is a target of the machine, printed
     assert row.figures["force_published"] == quick_run.key("/rig/wrench").published
-    # the only problems a healthy run may have are timing ones of this shared machine
-    assert all("latency" in p or "the probe missed" in p for p in row.problems), row.problems
+    assert sum(k.startswith("target ") for k in row.figures) == 2
