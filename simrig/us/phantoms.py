@@ -193,7 +193,9 @@ def shadow_loss_db(thickness_m: float, material: str = "phantom", medium: str = 
 #: the array (x), across the sweep: the seed's tilt (about the array axis) lets a plane pass under
 #: a beam only then (along the sweep a beam lies in every tilted plane), and a beam along the
 #: image at 2 MHz casts a full-width shadow, where one across it (5 mm, at a lateral beam width of
-#: about 3 mm) is filled from the sides.
+#: about 3 mm) is filled from the sides. They are 10 mm wide along the sweep: the elevation beam
+#: (a few mm at depth) half-lights the 1.5 mm next to each edge (0.57 there under a 6 mm beam), so
+#: a narrower beam leaves no 4 mm voxel row of the planner's grid in full shadow.
 CH8_PHANTOMS: dict[str, tuple[PhantomPrimitive, ...]] = {
     "square": (PhantomPrimitive(CH8_PHANTOM, (0.0, 0.0, -0.040), (0.010, 0.010, 0.010)),),
     "two_plates": (
@@ -201,12 +203,12 @@ CH8_PHANTOMS: dict[str, tuple[PhantomPrimitive, ...]] = {
         PhantomPrimitive(CH8_PHANTOM, (0.0, 0.012, -0.050), (0.014, 0.008, 0.003)),
     ),
     "parallel_beams": (
-        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.010, -0.035), (0.030, 0.003, 0.003)),
-        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.010, -0.035), (0.030, 0.003, 0.003)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.010, -0.035), (0.030, 0.005, 0.003)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.010, -0.035), (0.030, 0.005, 0.003)),
     ),
     "non_parallel_beams": (
-        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.010, -0.035), (0.030, 0.003, 0.003), (12.0, 0.0, 0.0)),
-        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.010, -0.045), (0.030, 0.003, 0.003), (-12.0, 8.0, 0.0)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, -0.010, -0.035), (0.030, 0.005, 0.003), (12.0, 0.0, 0.0)),
+        PhantomPrimitive(CH8_PHANTOM, (0.0, 0.010, -0.045), (0.030, 0.005, 0.003), (-12.0, 8.0, 0.0)),
     ),
 }
 
