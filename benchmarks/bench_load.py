@@ -444,6 +444,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-stall", action="store_true", help="do not stop the recorder")
     parser.add_argument("--only", choices=["sonoflow", "raw"])
     parser.add_argument("--keep", metavar="DIR", help="keep recordings and logs in DIR")
+    parser.add_argument("--default-queue", action="store_true",
+                        help="sonoflow: leave the classifier's input at the default queue (not queue_size: 1)")
     parser.add_argument("--role", choices=["router", "source", "consumer", "recorder"], help=argparse.SUPPRESS)
     parser.add_argument("--source", choices=list(STREAMS), help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
@@ -466,7 +468,8 @@ def main(argv: list[str] | None = None) -> int:
         where.mkdir(parents=True, exist_ok=True)
         if args.only != "raw":
             print("... sonoflow", file=sys.stderr, flush=True)
-            results.append(("sonoflow", load.run_load(args.seconds, stall_at_s=stall_at, workdir=where / "sonoflow")))
+            results.append(("sonoflow", load.run_load(args.seconds, stall_at_s=stall_at, workdir=where / "sonoflow",
+                                                      queue_size=None if args.default_queue else 1)))
         if args.only != "sonoflow":
             print("... raw zenoh", file=sys.stderr, flush=True)
             results.append(("raw", run_raw(args.seconds, stall_at, where)))

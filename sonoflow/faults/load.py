@@ -62,9 +62,11 @@ MEMORY_GROWTH_LIMIT_MB = 40.0
 9.6 MB/s at 10 Hz out, 40 MB in about 4 s."""
 
 
-def flow_text(namespace: str, *, duration_s: float, work_ms: float = 100.0) -> str:
+def flow_text(namespace: str, *, duration_s: float, work_ms: float = 100.0, queue_size: int | None = 1) -> str:
     """The scenario's flow: the robot-like rig and the camera are sources on wall-clock timers; the
-    classifier's input keeps one frame (``queue_size: 1``: a newer frame replaces a waiting one)."""
+    classifier's input keeps one frame (``queue_size: 1``: a newer frame replaces a waiting one;
+    None leaves the input at the default queue, to compare)."""
+    image_input = "camera/image" if queue_size is None else f"{{source: camera/image, queue_size: {queue_size}}}"
     return f"""\
 # sonoflow/faults/load.py: 1 kHz force + 100 Hz commands + 30 Hz 800x600 mono8 frames, a 10 Hz consumer
 flow: fault-load
@@ -84,7 +86,7 @@ operators:
     use: sonoflow.faults.load_ops:SlowClassifier
     config: {{work_ms: {work_ms}}}
     inputs:
-      image: {{source: camera/image, queue_size: 1}}
+      image: {image_input}
 """
 
 
@@ -227,7 +229,8 @@ def process_name(argv: list[str]) -> str:
         return argv[argv.index("--operator") + 1]
     if "sonoflow.zygote" in argv or "zygote" in " ".join(argv):
         return "zygote"
-    return "process"
+    module = next((a for a in argv if a.startswith("sonoflow.")), "")
+    return f"process {module}".rstrip()
 
 
 def cpu_ns(pid: int) -> int | None:
@@ -349,7 +352,7 @@ def _endpoint(namespace: str, launcher: subprocess.Popen[bytes], log: Path) -> s
 
 
 def run_load(seconds: float, *, stall_at_s: float | None, stall_s: float = STALL_S,
-             workdir: Path | None = None, work_ms: float = 100.0) -> LoadRun:
+             workdir: Path | None = None, work_ms: float = 100.0, queue_size: int | None = 1) -> LoadRun:
     """Run the flow for ``seconds`` of load; from ``stall_at_s`` after the sources start, freeze
     the recorder (SIGSTOP) for ``stall_s`` (None: no stall). Returns every figure."""
     load_average = os.getloadavg()
@@ -358,7 +361,7 @@ def run_load(seconds: float, *, stall_at_s: float | None, stall_s: float = STALL
         where.mkdir(parents=True, exist_ok=True)
         namespace = f"fault_load_{os.getpid()}"
         flow_path = where / "load.yaml"
-        flow_path.write_text(flow_text(namespace, duration_s=seconds, work_ms=work_ms))
+        flow_path.write_text(flow_text(namespace, duration_s=seconds, work_ms=work_ms, queue_size=queue_size))
         record = where / "load.mcap"
         record.unlink(missing_ok=True)
         log = where / "run.log"
@@ -388,7 +391,7 @@ def run_load(seconds: float, *, stall_at_s: float | None, stall_s: float = STALL
                 for pid in _descendants(launcher.pid):
                     if pid not in tracks:
                         tracks[pid] = ProcessTrack(process_name(_cmdline(pid)), pid)
-                    elif tracks[pid].name in ("zygote", "process"):  # a fork takes its title a moment later
+                    elif tracks[pid].name.startswith(("zygote", "process")):  # a fork takes its title later
                         tracks[pid].name = process_name(_cmdline(pid))
                 for track in tracks.values():
                     if track.pid == stopped_pid:
