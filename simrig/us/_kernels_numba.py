@@ -243,3 +243,119 @@ def echo_frame(  # pragma: no cover - compiled; checked against the numpy path b
             re = v.real * sc
             re += sp
             echo[line, i] = np.complex64(complex(re, v.imag * sc))
+
+
+@_jit
+def strongest_reflector(spec: np.ndarray, k_min: int, out: np.ndarray) -> None:  # pragma: no cover
+    """Per line, the first sample at or below ``k_min`` of the largest ``|spec|`` (numpy's argmax)."""
+    n_lines, n = spec.shape
+    for line in range(n_lines):
+        best = -np.inf
+        at = k_min
+        for i in range(k_min, n):
+            v = abs(spec[line, i])
+            if v > best:
+                best = v
+                at = i
+        out[line] = at
+
+
+@_jit
+def add_reverberation(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    echo: np.ndarray,  # complex64 (lines, n), updated
+    spec: np.ndarray,  # float32 (lines, n)
+    strongest: np.ndarray,  # int64 (lines,)
+    gains: np.ndarray,  # float32 (orders, lines): (reflection * a_b) ** order, from numpy
+    k_win: int,
+) -> None:
+    """:func:`simrig.us.echo._add_reverberation` given the strongest reflector and the gains:
+    the orders summed first per target sample, then added to the echo's real part."""
+    n_lines, n = spec.shape
+    n_orders = gains.shape[0]
+    buf = np.zeros(n, dtype=np.float32)
+    hit = np.zeros(n, dtype=np.bool_)
+    for line in range(n_lines):
+        s0 = strongest[line]
+        for order in range(1, n_orders + 1):
+            g = gains[order - 1, line]
+            for w in range(-k_win, k_win + 1):
+                src = s0 + w
+                dst = src + order * s0
+                if src < 0 or src >= n or dst >= n:
+                    continue
+                buf[dst] = buf[dst] + spec[line, src] * g
+                hit[dst] = True
+        for i in range(n):
+            if hit[i]:
+                v = echo[line, i]
+                re = v.real
+                re += buf[i]
+                echo[line, i] = np.complex64(complex(re, v.imag))
+                buf[i] = np.float32(0.0)
+                hit[i] = False
+
+
+@_jit
+def line_points(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    lines: np.ndarray,  # int64 (m,): which lines
+    depths: np.ndarray,  # int64 (k,): which depths
+    gap: np.ndarray,  # float64 (n_lines,)
+    centres: np.ndarray,  # float64 (n_depths,)
+    o32: np.ndarray,  # float32 (n_lines, 3)
+    u32: np.ndarray,  # float32 (n_lines, 3)
+    x: np.ndarray,  # out float32 (m, k)
+    y: np.ndarray,
+    z: np.ndarray,
+) -> None:
+    """:func:`simrig.us.geometry._points` of ``gap + centre`` on a grid of lines and depths."""
+    for a in range(lines.size):
+        li = lines[a]
+        g = gap[li]
+        for b in range(depths.size):
+            d32 = np.float32(g + centres[depths[b]])
+            x[a, b] = o32[li, 0] + d32 * u32[li, 0]
+            y[a, b] = o32[li, 1] + d32 * u32[li, 1]
+            z[a, b] = o32[li, 2] + d32 * u32[li, 2]
+
+
+@_jit
+def refine_cells(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    coarse: np.ndarray,  # int8 (ml, md): labels on every second line and depth
+    gap: np.ndarray,  # float64 (n_lines,)
+    centres: np.ndarray,  # float64 (n_depths,)
+    o32: np.ndarray,  # float32 (n_lines, 3)
+    u32: np.ndarray,  # float32 (n_lines, 3)
+    out: np.ndarray,  # out int8 (n_lines, n_depths): the coarse label of each cell
+    fl: np.ndarray,  # out int64 (capacity,): lines of the samples still to look up ...
+    fd: np.ndarray,  # ... their depths
+    x: np.ndarray,  # out float32 (capacity,): and their points
+    y: np.ndarray,
+    z: np.ndarray,
+) -> int:
+    """The fill and the list of samples to look up of :func:`simrig.us.properties.grid_labels`,
+    in its order (cells row by row, then the cell's samples); returns how many."""
+    ml, md = coarse.shape
+    n_lines, n_depths = out.shape
+    for i in range(n_lines):
+        for j in range(n_depths):
+            out[i, j] = coarse[i // 2, j // 2]
+    count = 0
+    for ci in range(ml):
+        for cj in range(md):
+            c = coarse[ci, cj]
+            inner = ci < ml - 1 and cj < md - 1
+            if inner and coarse[ci + 1, cj] == c and coarse[ci, cj + 1] == c and coarse[ci + 1, cj + 1] == c:
+                continue  # a uniform cell: filled with its corner's tissue
+            for corner in range(1, 4):  # (0, 1), (1, 0), (1, 1): (0, 0) is the coarse sample itself
+                li = 2 * ci + corner // 2
+                di = 2 * cj + corner % 2
+                if li >= n_lines or di >= n_depths:
+                    continue
+                fl[count] = li
+                fd[count] = di
+                d32 = np.float32(gap[li] + centres[di])
+                x[count] = o32[li, 0] + d32 * u32[li, 0]
+                y[count] = o32[li, 1] + d32 * u32[li, 1]
+                z[count] = o32[li, 2] + d32 * u32[li, 2]
+                count += 1
+    return count

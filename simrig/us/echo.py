@@ -202,6 +202,16 @@ def _add_reverberation(echo: ComplexArray, spec: Float32Array, probe: ProbeGeome
     """
     n_lines, n_samples = spec.shape
     k_min = math.ceil(_REVERB_MIN_DEPTH_M / probe.sample_spacing_m)
+    if kernels.enabled() and probe.reverberation_orders >= 1:
+        k = kernels.impl()
+        at = np.empty(n_lines, dtype=np.int64)
+        k.strongest_reflector(spec, k_min, at)
+        a_b = spec[np.arange(n_lines), at]
+        gains = np.stack([(np.float32(probe.transducer_reflection) * a_b) ** order
+                          for order in range(1, probe.reverberation_orders + 1)])
+        k.add_reverberation(echo, spec, at, np.ascontiguousarray(gains, dtype=np.float32),
+                            math.ceil(_REVERB_WINDOW_M / probe.sample_spacing_m))
+        return
     strongest = np.argmax(np.abs(spec[:, k_min:]), axis=1) + k_min
     spec_flat = spec.reshape(-1)
     line_start = (np.arange(n_lines) * n_samples)[:, None]

@@ -186,6 +186,8 @@ def grid_labels(
     then; about 40 % of the lookups.
     """
     n_lines, n_depths = origins.shape[0], centres_m.size
+    if kernels.enabled():
+        return _grid_labels_compiled(medium, origins, dirs, gap_m, centres_m, extra)
     ml, md = (n_lines + 1) // 2, (n_depths + 1) // 2
     li, di = np.arange(ml) * 2, np.arange(md) * 2
     coarse = medium.tissue_labels_xyz(*_points(origins[li], dirs[li], gap_m[li, None] + centres_m[None, di]))
@@ -209,6 +211,42 @@ def grid_labels(
     found = np.asarray(medium.tissue_labels_xyz(x, y, z), dtype=np.int8) if x.size else np.zeros(0, np.int8)
     out[fl, fd] = found[: fl.size]
     return out, (found[fl.size :] if more is not None else None)
+
+
+def _grid_labels_compiled(
+    medium: Medium,
+    origins: FloatArray,
+    dirs: FloatArray,
+    gap_m: FloatArray,
+    centres_m: FloatArray,
+    extra: Callable[[LabelArray], tuple[Float32Array, Float32Array, Float32Array] | None] | None,
+) -> tuple[LabelArray, LabelArray | None]:
+    """:func:`grid_labels` with the point lists built by :mod:`simrig.us.kernels` (the same points
+    in the same order)."""
+    k = kernels.impl()
+    n_lines, n_depths = origins.shape[0], centres_m.size
+    ml, md = (n_lines + 1) // 2, (n_depths + 1) // 2
+    o32, u32 = np.ascontiguousarray(origins, dtype=np.float32), np.ascontiguousarray(dirs, dtype=np.float32)
+    gap = np.ascontiguousarray(gap_m, dtype=np.float64)
+    centres = np.ascontiguousarray(centres_m, dtype=np.float64)
+    cx, cy, cz = (np.empty((ml, md), dtype=np.float32) for _ in range(3))
+    k.line_points(np.arange(ml) * 2, np.arange(md) * 2, gap, centres, o32, u32, cx, cy, cz)
+    coarse = medium.tissue_labels_xyz(cx, cy, cz)
+    coarse = _checked_labels(np.asarray(coarse, dtype=np.int8), medium.tissues, "medium.tissue_labels_xyz")
+    coarse = np.ascontiguousarray(coarse)
+    out = np.empty((n_lines, n_depths), dtype=np.int8)
+    capacity = 3 * ml * md
+    fl, fd = np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.int64)
+    fx, fy, fz = (np.empty(capacity, dtype=np.float32) for _ in range(3))
+    count = k.refine_cells(coarse, gap, centres, o32, u32, out, fl, fd, fx, fy, fz)
+    fl, fd = fl[:count], fd[:count]
+    x, y, z = fx[:count], fy[:count], fz[:count]
+    more = None if extra is None else extra(coarse)
+    if more is not None:
+        x, y, z = (np.concatenate([a, b]) for a, b in zip((x, y, z), more, strict=True))
+    found = np.asarray(medium.tissue_labels_xyz(x, y, z), dtype=np.int8) if x.size else np.zeros(0, np.int8)
+    out[fl, fd] = found[:count]
+    return out, (found[count:] if more is not None else None)
 
 
 def coarse_support_m(coarse: LabelArray, tissues: tuple[Tissue, ...], n_lines: int, du: float) -> FloatArray:
