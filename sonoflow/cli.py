@@ -353,7 +353,9 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     return doctor(args.profile, args.only)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(*, package_commands: bool = True) -> argparse.ArgumentParser:
+    """The whole command line; ``package_commands=False``: the runtime's own commands only (the
+    packages' entry points import every operator package, ~2 s of CPU on a slow machine)."""
     parser = argparse.ArgumentParser(prog="sonoflow", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -458,14 +460,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", metavar="NAME", help="run one scenario, e.g. operator-kill")
     p.set_defaults(func=cmd_doctor)
 
-    for entry in importlib.metadata.entry_points(group="sonoflow.commands"):
-        entry.load()(sub)  # e.g. simrig's ``simulate``: commands of packages built on the runtime
+    if package_commands:
+        for entry in importlib.metadata.entry_points(group="sonoflow.commands"):
+            entry.load()(sub)  # e.g. simrig's ``simulate``: commands of packages built on the runtime
     return parser
+
+
+def _parser_for(argv: list[str]) -> argparse.ArgumentParser:
+    """Without the packages' commands when the command is the runtime's own (``run``, ``replay``,
+    ...): every flow, test and restart starts this CLI, and none of those needs them."""
+    parser = build_parser(package_commands=False)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    own = {name for action in parser._actions if isinstance(action, argparse._SubParsersAction)
+           for name in action.choices}
+    return parser if command in own else build_parser()
 
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = _parser_for(argv).parse_args(argv)
     try:
         code: int = args.func(args)
         return code
