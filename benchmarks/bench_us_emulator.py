@@ -2,7 +2,9 @@
 per-scanline reference, on the same subject in the same process.
 
 Run from the repository root: ``python benchmarks/bench_us_emulator.py [--frames N] [--before REV]``.
-One thread (BLAS/OpenMP pinned before numpy is imported).  "before" is ``simrig/ultrasound.py`` at
+One thread (BLAS/OpenMP pinned before numpy is imported).  "now" runs the numba kernels of
+``simrig/us/kernels.py`` when numba is installed; "now, numpy path" is the same code with them
+off (``SIMRIG_US_KERNELS=numpy``), the same bytes.  "before" is ``simrig/ultrasound.py`` at
 git revision ``--before`` (default: the last revision before the split into ``simrig/us/``),
 loaded from git into this process; it renders the same poses.  The paths are timed frame by frame
 in turn (A B A B ...), so a machine whose speed drifts (other processes, clock) slows them alike,
@@ -48,6 +50,7 @@ from simrig.ultrasound import (  # noqa: E402
     render_frame,
     render_frame_reference,
 )
+from simrig.us import kernels  # noqa: E402
 from simrig.us.realism import cpu_model  # noqa: E402
 
 #: The emulator before the issue-9 work (the commit before ``simrig/us/`` existed).
@@ -155,6 +158,15 @@ class _CountingMedium:
         return out
 
 
+def _numba_version() -> str:
+    """``numba X`` with the compiled kernels on, else why not (simrig/us/kernels.py)."""
+    if not kernels.enabled():
+        return "numba kernels off (numpy path)"
+    import numba
+
+    return f"numba {numba.__version__} kernels"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--frames", type=int, default=40, help="frames per path and case")
@@ -174,7 +186,8 @@ def main() -> None:
         ("linear, transverse", ProbeGeometry.linear(), "transverse", "linear"),
         ("trapezoid, paramedian", ProbeGeometry.trapezoidal(), "paramedian_sagittal", "trapezoidal"),
     ]
-    print(f"CPU: {cpu_model()}; python {sys.version.split()[0]}, numpy {np.__version__}; "
+    print(f"CPU: {cpu_model()}; python {sys.version.split()[0]}, numpy {np.__version__}, "
+          f"{_numba_version()}; "
           f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(f"subject seed {args.seed}; one thread; 256 scanlines x 512 samples; 5 N; poses stepped along L5..L1;")
     print("realism on: side lobes, elevation slices, session gain/TGC/dynamic range, dry gel, receiver noise")
@@ -196,7 +209,16 @@ def main() -> None:
         def now_plain(k: int, probe: ProbeGeometry = plain, poses: list = poses) -> object:
             return render_frame(patient, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
 
+        def now_numpy(k: int, probe: ProbeGeometry = probe, poses: list = poses) -> object:
+            os.environ["SIMRIG_US_KERNELS"] = "numpy"
+            try:
+                return render_frame(patient, poses[k], probe, force_n=5.0, noise_rng=np.random.default_rng(k))
+            finally:
+                os.environ.pop("SIMRIG_US_KERNELS")
+
         paths: list[tuple[str, Callable[[int], object]]] = [("now (realism on)", now)]
+        if kernels.enabled():
+            paths.append(("now, numpy path (no numba)", now_numpy))
         if before is not None:
             old_probe = before.ProbeGeometry.linear() if kind == "linear" else before.ProbeGeometry.trapezoidal()
 

@@ -359,3 +359,91 @@ def refine_cells(  # pragma: no cover - compiled; checked against the numpy path
                 z[count] = o32[li, 2] + d32 * u32[li, 2]
                 count += 1
     return count
+
+
+@_jit
+def _times_real(a: np.complex64, f: np.float32) -> tuple[np.float32, np.float32]:  # pragma: no cover
+    """numpy's complex64 times float32: ``(a)(f + 0i)``, signs of zeros included."""
+    zero = np.float32(0.0)
+    return a.real * f - a.imag * zero, a.real * zero + a.imag * f
+
+
+@_jit
+def side_exponent(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    r0k: np.ndarray, atten: np.ndarray, out: np.ndarray
+) -> None:
+    """``-atten * max(i - (r0 - 1), 0)`` per mixed line (float32), whose ``exp`` numpy takes."""
+    k, n = out.shape
+    for a in range(k):
+        start = np.float32(r0k[a] - 1)
+        neg = -atten[a]
+        for i in range(n):
+            below = np.float32(i) - start
+            if below < np.float32(0.0):
+                below = np.float32(0.0)
+            out[a, i] = neg * below
+
+
+@_jit
+def mix_side_slices(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    echo: np.ndarray,  # complex64 (lines, n), updated on ``lines``
+    spec: np.ndarray,  # float32 (lines, n), updated on ``lines``
+    speckle: np.ndarray,  # complex64 (lines, n)
+    labels: np.ndarray,  # int8 (lines, n)
+    lines: np.ndarray,  # int64 (k,): the lines where a side slice meets bone elsewhere
+    r0k: np.ndarray,  # int64 (k,): the centre slice's bone row (n: none)
+    rk: np.ndarray,  # int64 (2, k): the side slices' bone rows
+    dk: np.ndarray,  # bool (2, k): whether each side slice differs from the centre
+    decay: np.ndarray,  # float32 (k, n): exp of side_exponent
+    ratio: np.ndarray,  # float32 (k,): scatter factor above the bone / the PSF's there
+    scatter_scale: np.ndarray,  # float32 (n,)
+    loss_at: np.ndarray,  # float32 (2, k)
+    rho_to_bone: np.ndarray,  # float32 per label
+    w_near: np.ndarray,  # float32 (k,): incidence weight of the nearest line with bone
+    centre_w: np.float32,
+    side_w: np.float32,
+) -> None:
+    """:func:`simrig.us.elevation.mix_side_slices` on its lines, operation for operation."""
+    n = echo.shape[1]
+    row_re = np.empty(n, dtype=np.float32)
+    row_im = np.empty(n, dtype=np.float32)
+    row_spec = np.empty(n, dtype=np.float32)
+    zero = np.float32(0.0)
+    for a in range(lines.size):
+        line = lines[a]
+        r0 = r0k[a]
+        agree = np.float32((not dk[0, a]) + (not dk[1, a]))
+        c = side_w * agree
+        c = centre_w + c
+        for i in range(n):
+            base = echo[line, i]
+            if i < r0:
+                t_re, t_im = base.real, base.imag
+            else:
+                f = decay[a, i] * ratio[a]
+                f *= scatter_scale[i]
+                t_re, t_im = _times_real(speckle[line, i], f)
+            m = zero
+            for j in range(2):
+                m += side_w if dk[j, a] and i < rk[j, a] else zero
+            e_re, e_im = _times_real(base, c)
+            tm_re = t_re * m - t_im * zero
+            tm_im = t_re * zero + t_im * m
+            row_re[i] = e_re + tm_re
+            row_im[i] = e_im + tm_im
+            row_spec[i] = spec[line, i] * c
+        for j in range(2):
+            rr = rk[j, a]
+            if not dk[j, a] or rr >= n:
+                continue
+            q = min(rr, r0) - 1
+            q = 0 if q < 0 else (n - 1 if q > n - 1 else q)
+            spike = side_w * rho_to_bone[labels[line, q]]
+            spike *= loss_at[j, a]
+            spike *= w_near[a]
+            row_re[rr] += spike
+            row_im[rr] += zero
+            row_spec[rr] += spike
+        for i in range(n):
+            echo[line, i] = np.complex64(complex(row_re[i], row_im[i]))
+            spec[line, i] = row_spec[i]

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from simrig.patient import SUPPORT_DEPTH_M, Tissue
+from simrig.us import kernels
 from simrig.us._util import BoolArray, ComplexArray, Float32Array, FloatArray, _as_matrix, _checked_labels
 from simrig.us.beam import elevation_sigma_m
 from simrig.us.geometry import ProbeGeometry, _points
@@ -236,6 +237,10 @@ def mix_side_slices(
     if lines.size == 0:
         return
     loss_at, scale_ref, atten = (t[..., lines] for t in terms)
+    if kernels.enabled():
+        _mix_compiled(echo, spec, labels, speckle, first_bone, weights, rows, lines, r0, differ,
+                      (loss_at, scale_ref, atten), tissues, scatter_scale)
+        return
     k = lines.size
     i = np.arange(n, dtype=np.float32)[None, :]
     r0k = r0[lines]
@@ -275,6 +280,47 @@ def mix_side_slices(
         new_spec[hit, rr] += spike
     echo[lines] = new_echo
     spec[lines] = new_spec
+
+
+def _rho_to_bone(tissues: tuple[Tissue, ...]) -> Float32Array:
+    """Amplitude reflection from each tissue into bone."""
+    tab_bone = next(q for q, t in enumerate(tissues) if t.is_bone)
+    z = np.array([t.impedance_mrayl for t in tissues], dtype=np.float64)
+    return np.asarray(((z[tab_bone] - z) / (z[tab_bone] + z)).astype(np.float32), dtype=np.float32)
+
+
+def _mix_compiled(
+    echo: ComplexArray,
+    spec: Float32Array,
+    labels: NDArray[np.int8],
+    speckle: ComplexArray,
+    first_bone: NDArray[np.intp],
+    weights: Float32Array,
+    rows: NDArray[np.intp],
+    lines: NDArray[np.intp],
+    r0: NDArray[np.intp],
+    differ: NDArray[np.bool_],
+    terms: tuple[Float32Array, Float32Array, Float32Array],
+    tissues: tuple[Tissue, ...],
+    scatter_scale: Float32Array,
+) -> None:
+    """:func:`mix_side_slices` on ``lines`` by :func:`simrig.us._kernels_numba.mix_side_slices`
+    (the decay's ``exp`` by numpy, as on the numpy path)."""
+    k = kernels.impl()
+    n = labels.shape[1]
+    loss_at, scale_ref, atten = terms
+    r0k = np.ascontiguousarray(r0[lines], dtype=np.int64)
+    decay = np.empty((lines.size, n), dtype=np.float32)
+    k.side_exponent(r0k, np.ascontiguousarray(atten, dtype=np.float32), decay)
+    np.exp(decay, out=decay)
+    ratio = np.ascontiguousarray(scale_ref / scatter_scale[np.clip(r0k - 1, 0, n - 1)], dtype=np.float32)
+    w_near = np.ascontiguousarray(weights[nearest_bone_line(first_bone)[lines]], dtype=np.float32)
+    k.mix_side_slices(
+        echo, spec, speckle, labels, np.ascontiguousarray(lines, dtype=np.int64), r0k,
+        np.ascontiguousarray(rows[:, lines], dtype=np.int64), np.ascontiguousarray(differ[:, lines]), decay, ratio,
+        np.ascontiguousarray(scatter_scale), np.ascontiguousarray(loss_at, dtype=np.float32), _rho_to_bone(tissues),
+        w_near, np.float32(CENTRE_WEIGHT), np.float32(SIDE_WEIGHT),
+    )
 
 
 def nearest_bone_line(first_bone: NDArray[np.intp]) -> NDArray[np.intp]:

@@ -36,15 +36,20 @@ def test_kernels_give_the_numpy_paths_bytes_on_a_subject(monkeypatch: pytest.Mon
     base = ProbeGeometry.linear() if orientation == "transverse" else ProbeGeometry.trapezoidal()
     probe = draw_session_settings(base, np.random.default_rng(2))
     y = patient.ground_truth()["spinous_y_m"]["L3"]
+    mixed = 0
     for dy in (0.0, 0.011):  # over a spinous process and beside it
         pose = probe_pose(patient, y + dy, orientation)
         (p0, e0, f0), (p1, e1, f1) = _both(monkeypatch, patient, pose, probe)
         assert p0.first_bone.max() >= 0  # bone in view: the interfaces and shadow are exercised
+        assert p0.side_rows is not None
+        r0 = np.where(p0.first_bone >= 0, p0.first_bone, probe.n_samples)
+        mixed += int((p0.side_rows != r0[None, :]).any(axis=0).sum())  # lines the side slices change
         assert p0.labels.tobytes() == p1.labels.tobytes()
         assert p0.speckle.tobytes() == p1.speckle.tobytes()
         assert e0.tobytes() == e1.tobytes()
         assert f0.bmode.tobytes() == f1.bmode.tobytes()
         assert f0.bone_mask.tobytes() == f1.bone_mask.tobytes()
+    assert mixed > 0
 
 
 def test_kernels_give_the_numpy_paths_bytes_on_a_phantom_without_fibres(monkeypatch: pytest.MonkeyPatch) -> None:
