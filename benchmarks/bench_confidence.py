@@ -1,17 +1,27 @@
 """Confidence map of a 256x256 real image: ours (fixed pattern + CHOLMOD with the symbolic analysis
-reused) beside the plain scipy baseline (the same system, ``spsolve`` with its default ordering) and
-SuperLU with a symmetric ordering, in one run. Goal: at most 100 ms on 2 cores.
+reused) with the grid nested-dissection ordering (new) and with CHOLMOD's own AMD (old), beside the
+plain scipy baseline (the same system, ``spsolve`` with its default ordering) and SuperLU with a
+symmetric ordering, in one run. Goal: at most 100 ms on 2 cores.
 
 Run from the repository root: ``python benchmarks/bench_confidence.py [--repeats 5] [--size 256]``.
 The image is the confidence-map reference (shared/data/confidence_maps/neck_input.png) resized; the
-error column is the max abs difference from the baseline's map.
+error column is the max abs difference from the baseline's map. Old and new are timed alternately
+(the machine is shared: a drift in load hits both alike); the table gives the median and the minimum.
+The ordering table gives nnz(L) and the factorisation's flops (sum over columns of L of the squared
+column count) for the supernodal factor CHOLMOD uses and for the simplicial one, and the numeric
+factorisation and triangular solves alone. cvxopt's CHOLMOD calls the OpenBLAS bundled with it,
+printed below: a single-threaded build, so OPENBLAS_NUM_THREADS changes nothing and one frame uses
+one core (cvxopt also holds the GIL, so two threads do not overlap either).
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import glob
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -22,7 +32,7 @@ from scipy import sparse
 from scipy.sparse.linalg import spsolve
 
 from benchmarks.procfs import cpu_model
-from operators.confidence.core import ConfidenceMap, ConfidenceParams
+from operators.confidence.core import ConfidenceMap, ConfidenceParams, Ordering
 
 IMAGE = Path(__file__).resolve().parents[2] / "shared" / "data" / "confidence_maps" / "neck_input.png"
 
@@ -44,7 +54,7 @@ def baseline(cm: ConfidenceMap, image: np.ndarray) -> np.ndarray:
     return out.reshape(img.shape)
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:  # type: ignore[no-untyped-def]
+def timed(fn: Callable[[], object], repeats: int) -> tuple[float, object]:
     times, out = [], None
     for _ in range(repeats):
         t = time.perf_counter()
@@ -53,29 +63,143 @@ def timed(fn, repeats: int) -> tuple[float, object]:  # type: ignore[no-untyped-
     return float(np.median(times)) * 1e3, out
 
 
+def alternating(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, tuple[float, float, float]]:
+    """(median wall, min wall, median CPU) ms of each function, called in turn ``repeats`` times.
+    CPU time (this process) is the steadier figure on a loaded machine: waiting for a core is not in it."""
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t, c = time.perf_counter(), time.process_time()
+            fn()
+            times[k].append((time.perf_counter() - t, time.process_time() - c))
+    out = {}
+    for k, v in times.items():
+        a = np.asarray(v) * 1e3
+        out[k] = (float(np.median(a[:, 0])), float(a[:, 0].min()), float(np.median(a[:, 1])))
+    return out
+
+
+def old_assembly(cm: ConfidenceMap, img: np.ndarray) -> np.ndarray:
+    """The previous per-frame assembly: weights by gathering both ends of every edge, degrees by
+    bincount, the CSC data by a second gather (what the new slices replace)."""
+    lo, hi = img.min(), img.max()
+    f = ((img - lo) / (hi - lo + 2.2e-16) * cm._depth_weight).ravel()
+    s = np.abs(f[cm._a] - f[cm._b])
+    s /= s.max() + 2.2e-16
+    s[cm._n_vertical:] += cm.params.gamma
+    s /= s.max() + 2.2e-16
+    w = np.exp(-cm.params.beta * s) + 1e-5
+    n = img.size
+    degree = np.bincount(cm._a, w, n) + np.bincount(cm._b, w, n)
+    return np.asarray(np.concatenate([-w[cm._inner], degree[cm._unknown]])[cm._order])
+
+
+def new_assembly(cm: ConfidenceMap, img: np.ndarray) -> np.ndarray:
+    w = cm.edge_weights(img)
+    return np.asarray(np.concatenate([-w, cm._degree(w, img.shape)])[cm._take])
+
+
+def factor_stats(cm: ConfidenceMap, supernodal: int) -> tuple[int, float]:
+    """nnz(L) and flops (sum of squared column counts) of ``cm``'s system under its ordering."""
+    import cvxopt
+    import cvxopt.cholmod as cholmod
+
+    from operators.confidence.core import grid_nested_dissection
+
+    saved = dict(cholmod.options)
+    try:
+        if cm.ordering == "nd":
+            rows, cols = cm._key[0] if cm._key else (0, 0)
+            number = np.full(rows * cols, -1)
+            number[cm._unknown] = np.arange(cm._unknown.size)
+            order = number[grid_nested_dissection(rows, cols)]
+            cholmod.options.update(supernodal=supernodal, postorder=True, nmethods=1)
+            f = cholmod.symbolic(cm._sp, p=cvxopt.matrix(order[order >= 0].tolist()), uplo="L")
+        else:
+            cholmod.options.update(supernodal=supernodal, postorder=True, nmethods=0)
+            f = cholmod.symbolic(cm._sp, uplo="L")
+        cholmod.numeric(cm._sp, f)
+        lower = cholmod.getfactor(f)
+    finally:
+        cholmod.options.clear()
+        cholmod.options.update(saved)
+    counts = np.bincount(np.asarray(lower.J, dtype=np.int64).ravel(), minlength=cm._m).astype(np.float64)
+    return int(counts.sum()), float((counts * counts).sum())
+
+
+def blas_config() -> str:
+    """The OpenBLAS build cvxopt's CHOLMOD is linked with."""
+    import cvxopt
+
+    libs = glob.glob(str(Path(cvxopt.__file__).parents[1] / "cvxopt.libs" / "libopenblas*"))
+    if not libs:
+        return "cvxopt's OpenBLAS not found"
+    lib = ctypes.CDLL(libs[0])
+    lib.openblas_get_config.restype = ctypes.c_char_p
+    return lib.openblas_get_config().decode()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--size", type=int, default=256)
     args = ap.parse_args()
+    import cvxopt
+    import cvxopt.cholmod as cholmod
+
     image = cv2.resize(cv2.imread(str(IMAGE), cv2.IMREAD_GRAYSCALE), (args.size, args.size),
                        interpolation=cv2.INTER_AREA)
     params = ConfidenceParams(2.0, 90.0, 0.03)
-    ours = ConfidenceMap(params)
-    ours(image)  # the first frame of a stream pays the symbolic analysis
-    t_first, _ = timed(lambda: ConfidenceMap(params)(image), 1)
-    t_base, ref = timed(lambda: baseline(ours, image), args.repeats)
-    t_ours, got = timed(lambda: ours(image), args.repeats)
+    maps = {o: ConfidenceMap(params, ordering=o) for o in ("amd", "nd")}
+    for m in maps.values():
+        m(image)  # the first frame of a stream pays the symbolic analysis
+    t_first = {o: timed(lambda o=o: ConfidenceMap(params, ordering=o)(image), 1)[0] for o in maps}  # type: ignore[misc]
+    t_base, ref = timed(lambda: baseline(maps["nd"], image), args.repeats)
     t_lu, lu = timed(lambda: ConfidenceMap(params, "splu")(image), args.repeats)
+    frames = alternating({o: (lambda m=m: m(image)) for o, m in maps.items()}, args.repeats * 2)  # type: ignore[misc]
+    numeric = alternating({o: (lambda m=m: cholmod.numeric(m._sp, m._symbolic)) for o, m in maps.items()},  # type: ignore[misc]
+                          args.repeats * 2)
+    solves = alternating({o: (lambda m=m: cholmod.solve(m._symbolic, cvxopt.matrix(np.ones(m._m))))  # type: ignore[misc]
+                          for o, m in maps.items()}, args.repeats * 2)
+    img64 = image.astype(np.float64)
+    assembly = alternating({"old": lambda: old_assembly(maps["nd"], img64),
+                            "new": lambda: new_assembly(maps["nd"], img64)}, args.repeats * 2)
+    same = float(np.abs(old_assembly(maps["nd"], img64) - new_assembly(maps["nd"], img64)).max())
+    errs = {o: float(np.abs(m.map64(image) - ref).max()) for o, m in maps.items()}
     print(f"CPU: {cpu_model()}")
-    print(f"confidence map {args.size}x{args.size}, median of {args.repeats} (ms per frame)")
-    print(f"{'method':58s} {'ms':>8s} {'max err':>9s}")
-    print(f"{'baseline: scipy spsolve, default ordering':58s} {t_base:8.1f} {0:9.1e}")
-    print(f"{'SuperLU, MMD_AT_PLUS_A ordering':58s} {t_lu:8.1f} {np.abs(lu - ref).max():9.1e}")
-    print(f"{'ours: fixed pattern + CHOLMOD, symbolic reused (stream)':58s} {t_ours:8.1f} "
-          f"{np.abs(got - ref).max():9.1e}")
-    print(f"{'ours: first frame (with the symbolic analysis)':58s} {t_first:8.1f}")
-    print(f"speed-up over the baseline: {t_base / t_ours:.1f}x; goal 100 ms: {'met' if t_ours <= 100 else 'NOT met'}")
+    print(f"BLAS under CHOLMOD: {blas_config()}")
+    print(f"confidence map {args.size}x{args.size} ({maps['nd']._m} unknowns); ms per frame, median of "
+          f"{args.repeats} (baseline, SuperLU) or {2 * args.repeats} alternating (ours)")
+    print(f"{'method':62s} {'median':>8s} {'min':>8s} {'max err':>9s} {'CPU med':>8s}")
+    print(f"{'baseline: scipy spsolve, default ordering':62s} {t_base:8.1f} {'':8s} {0:9.1e}")
+    print(f"{'SuperLU, MMD_AT_PLUS_A ordering':62s} {t_lu:8.1f} {'':8s} {np.abs(lu - ref).max():9.1e}")
+    labels: dict[Ordering, str] = {"amd": "old: fixed pattern + CHOLMOD (its AMD), symbolic reused",
+                                   "nd": "new: the same with the grid nested dissection"}
+    for o in ("amd", "nd"):
+        med, low, cpu = frames[o]
+        print(f"{labels[o]:62s} {med:8.1f} {low:8.1f} {errs[o]:9.1e} {cpu:8.1f}")  # type: ignore[index]
+    for o in ("amd", "nd"):
+        print(f"{'first frame, ' + o + ' (with the symbolic analysis)':62s} {t_first[o]:8.1f}")
+    for k, label in (("old", "per-frame assembly, old (edge gathers + bincount)"),
+                     ("new", "per-frame assembly, new (image slices, one gather)")):
+        med, low, cpu = assembly[k]
+        print(f"{label:62s} {med:8.1f} {low:8.1f} {same if k == 'new' else 0.0:9.1e} {cpu:8.1f}")
+    print()
+    print(f"{'ordering':10s} {'nnz(L) super':>13s} {'flops super':>12s} {'nnz(L) simpl':>13s} {'flops simpl':>12s} "
+          f"{'numeric med/min ms':>19s} {'solve med/min ms':>17s}")
+    for o in ("amd", "nd"):
+        nnz_s, fl_s = factor_stats(maps[o], 2)  # type: ignore[index]
+        nnz_p, fl_p = factor_stats(maps[o], 0)  # type: ignore[index]
+        print(f"{o:10s} {nnz_s:13d} {fl_s:12.3g} {nnz_p:13d} {fl_p:12.3g} "
+              f"{numeric[o][0]:9.1f}/{numeric[o][1]:<9.1f} {solves[o][0]:8.1f}/{solves[o][1]:<8.1f}")
+    print("(numeric and solve: CHOLMOD alone, wall median/min ms; CPU medians: "
+          + ", ".join(f"{o} {numeric[o][2]:.1f} + {solves[o][2]:.1f}" for o in ("amd", "nd")) + ")")
+    new = frames["nd"][0]
+    old_frame = frames["amd"][0] + assembly["old"][0] - assembly["new"][0]  # AMD with the old assembly
+    print(f"\nold frame (AMD + old assembly, estimated as AMD frame + assembly difference): {old_frame:.1f} ms; "
+          f"new {new:.1f} ms")
+    print(f"new over old: {old_frame / new:.2f}x (median); over the baseline {t_base / new:.1f}x; "
+          f"goal 100 ms: {'met' if new <= 100 else 'NOT met'}")
 
 
 if __name__ == "__main__":
