@@ -147,15 +147,18 @@ def main() -> None:
     import cvxopt
     import cvxopt.cholmod as cholmod
 
-    image = cv2.resize(cv2.imread(str(IMAGE), cv2.IMREAD_GRAYSCALE), (args.size, args.size),
-                       interpolation=cv2.INTER_AREA)
+    raw = cv2.imread(str(IMAGE), cv2.IMREAD_GRAYSCALE)
+    if raw is None:
+        raise SystemExit(f"cannot read the reference image {IMAGE}")
+    image = cv2.resize(raw, (args.size, args.size), interpolation=cv2.INTER_AREA)
     params = ConfidenceParams(2.0, 90.0, 0.03)
     maps = {o: ConfidenceMap(params, ordering=o) for o in ("amd", "nd")}
     for m in maps.values():
         m(image)  # the first frame of a stream pays the symbolic analysis
     t_first = {o: timed(lambda o=o: ConfidenceMap(params, ordering=o)(image), 1)[0] for o in maps}  # type: ignore[misc]
-    t_base, ref = timed(lambda: baseline(maps["nd"], image), args.repeats)
-    t_lu, lu = timed(lambda: ConfidenceMap(params, "splu")(image), args.repeats)
+    t_base, ref_out = timed(lambda: baseline(maps["nd"], image), args.repeats)
+    t_lu, lu_out = timed(lambda: ConfidenceMap(params, "splu")(image), args.repeats)
+    ref, lu = np.asarray(ref_out), np.asarray(lu_out)
     frames = alternating({o: (lambda m=m: m(image)) for o, m in maps.items()}, args.repeats * 2)  # type: ignore[misc]
     numeric = alternating({o: (lambda m=m: cholmod.numeric(m._sp, m._symbolic)) for o, m in maps.items()},  # type: ignore[misc]
                           args.repeats * 2)
@@ -177,7 +180,7 @@ def main() -> None:
                                    "nd": "new: the same with the grid nested dissection"}
     for o in ("amd", "nd"):
         med, low, cpu = frames[o]
-        print(f"{labels[o]:62s} {med:8.1f} {low:8.1f} {errs[o]:9.1e} {cpu:8.1f}")  # type: ignore[index]
+        print(f"{labels[o]:62s} {med:8.1f} {low:8.1f} {errs[o]:9.1e} {cpu:8.1f}")
     for o in ("amd", "nd"):
         print(f"{'first frame, ' + o + ' (with the symbolic analysis)':62s} {t_first[o]:8.1f}")
     for k, label in (("old", "per-frame assembly, old (edge gathers + bincount)"),
@@ -188,8 +191,8 @@ def main() -> None:
     print(f"{'ordering':10s} {'nnz(L) super':>13s} {'flops super':>12s} {'nnz(L) simpl':>13s} {'flops simpl':>12s} "
           f"{'numeric med/min ms':>19s} {'solve med/min ms':>17s}")
     for o in ("amd", "nd"):
-        nnz_s, fl_s = factor_stats(maps[o], 2)  # type: ignore[index]
-        nnz_p, fl_p = factor_stats(maps[o], 0)  # type: ignore[index]
+        nnz_s, fl_s = factor_stats(maps[o], 2)
+        nnz_p, fl_p = factor_stats(maps[o], 0)
         print(f"{o:10s} {nnz_s:13d} {fl_s:12.3g} {nnz_p:13d} {fl_p:12.3g} "
               f"{numeric[o][0]:9.1f}/{numeric[o][1]:<9.1f} {solves[o][0]:8.1f}/{solves[o][1]:<8.1f}")
     print("(numeric and solve: CHOLMOD alone, wall median/min ms; CPU medians: "
