@@ -34,6 +34,22 @@ from sonoflow.messages import (
 )
 from sonoflow.operator import Context, Operator, Yields
 
+#: Contact grids by patient (``SubjectConfig.build`` returns one object per subject and seed): a
+#: process that sets up the robot again, as tests through the harness do, marches the bone once.
+_GRIDS: dict[int, tuple[Any, GriddedTissue]] = {}
+
+
+def contact_grid(patient: Any) -> GriddedTissue:
+    """``GriddedTissue.from_surface(patient)``, computed once per patient object (read-only arrays)."""
+    hit = _GRIDS.get(id(patient))
+    if hit is None or hit[0] is not patient:  # the patient is kept alive, so its id is not reused
+        grid = GriddedTissue.from_surface(patient)
+        for array in (grid.skin_grid_m, grid.bone_grid_m, grid.thickness_grid_m):
+            array.flags.writeable = False
+        hit = _GRIDS[id(patient)] = (patient, grid)
+    return hit[1]
+
+
 JOINT_NAMES = [f"iiwa_joint_{i + 1}" for i in range(7)]
 
 
@@ -94,7 +110,7 @@ class RobotRig(Operator):
         noise_seed = int(ctx.rng.integers(0, 2**63))
         rig = RigConfig(physics_hz=cfg.physics_hz, safety=safety, force_sensor=ForceSensorSpec.named(cfg.force_sensor),
                         tissue=tissue, noise_seed=noise_seed)
-        self.sim = RobotSim(rig, GriddedTissue.from_surface(self.patient))
+        self.sim = RobotSim(rig, contact_grid(self.patient))
         self._published_truth = False
         self._mode = ""
         self._origin_ns: int | None = None
