@@ -32,3 +32,15 @@ def test_the_experiment_writes_its_tables_with_the_baseline_beside(tmp_path: Pat
     assert "| square | soft_tissue | perpendicular |" in (tmp_path / "shadow.md").read_text()
     assert (tmp_path / "shadow.png").stat().st_size > 1000
     assert "perpendicular" in text
+
+
+@pytest.mark.parametrize("phantom", ["two_plates", "parallel_beams"])
+def test_plates_and_beams_shadow_and_the_shadow_pass_uncovers_them(tmp_path: Path, phantom: str) -> None:
+    """Before, their confidence maps marked no shadow (coverage 1.000), so the pass planned nothing."""
+    profile = replace(QUICK, phantoms=(phantom,), media=("water",), random_seeds=1, perpendicular_poses=20,
+                      random_poses=20, max_iter=60)
+    rows, _ = run(profile, tmp_path, log=lambda _: None)
+    by = {r.method: r for r in rows}
+    assert by["perpendicular"].coverage < 0.95  # voxels under the structure are occluded
+    assert by["perpendicular + ASR"].coverage > by["perpendicular"].coverage + 0.03
+    assert by["perpendicular + ASR"].poses > by["perpendicular"].poses
