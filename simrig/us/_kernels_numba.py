@@ -447,3 +447,27 @@ def mix_side_slices(  # pragma: no cover - compiled; checked against the numpy p
         for i in range(n):
             echo[line, i] = np.complex64(complex(row_re[i], row_im[i]))
             spec[line, i] = row_spec[i]
+
+
+@_jit
+def add_noise(  # pragma: no cover - compiled; checked against the numpy path by the tests
+    iq: np.ndarray,  # complex64 (lines, n), updated on the coupled lines
+    log_term: np.ndarray,  # float32 (lines, n): log1p(-u) (numpy's)
+    neg_var: np.ndarray,  # float32 (n,): -(level ** 2)
+    cos_p: np.ndarray,  # float32 (lines, n): cos of the phase (numpy's)
+    sin_p: np.ndarray,  # float32 (lines, n): sin of the phase (numpy's)
+    coupled: np.ndarray,  # bool (lines,)
+) -> None:
+    """The arithmetic of :func:`simrig.us.display._add_electronic_noise` (Box-Muller radius,
+    both components added) given numpy's transcendental functions."""
+    n_lines, n = iq.shape
+    for line in range(n_lines):
+        if not coupled[line]:
+            continue
+        for i in range(n):
+            r = log_term[line, i] * neg_var[i]
+            r = np.float32(np.sqrt(r))
+            v = iq[line, i]
+            re = v.real + cos_p[line, i] * r
+            im = v.imag + sin_p[line, i] * r
+            iq[line, i] = np.complex64(complex(re, im))

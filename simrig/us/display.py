@@ -12,6 +12,7 @@ import scipy.fft
 import scipy.signal
 from numpy.typing import NDArray
 
+from simrig.us import kernels
 from simrig.us._util import BoolArray, ComplexArray, Float32Array, FloatArray, _read_only
 from simrig.us.geometry import ProbeGeometry, scanline_geometry
 
@@ -102,6 +103,16 @@ def _add_electronic_noise(
         return
     shape = iq.shape
     u = rng.random((2, *shape), dtype=np.float32)
+    if kernels.enabled() and iq.ndim == 2 and iq.flags.c_contiguous:
+        log_term = np.log1p(np.negative(u[0], out=u[0]), out=u[0])
+        neg_var = np.negative(np.square(np.asarray(level, dtype=np.float32)))
+        phase = u[1]
+        phase *= np.float32(2.0 * math.pi)
+        kernels.impl().add_noise(
+            iq, log_term, np.ascontiguousarray(np.broadcast_to(neg_var, shape[-1:]), dtype=np.float32),
+            np.cos(phase), np.sin(phase, out=phase), np.ascontiguousarray(coupled, dtype=bool),
+        )
+        return
     radius = np.log1p(np.negative(u[0], out=u[0]), out=u[0])
     radius *= np.negative(np.square(np.asarray(level, dtype=np.float32)))
     np.sqrt(radius, out=radius)

@@ -71,3 +71,20 @@ def _phantom_names() -> list[str]:
     from simrig.ultrasound import CH8_PHANTOMS
 
     return list(CH8_PHANTOMS)
+
+
+def test_receiver_noise_kernel_adds_the_numpy_paths_noise(monkeypatch: pytest.MonkeyPatch) -> None:
+    from simrig.us.display import _add_electronic_noise
+
+    rng = np.random.default_rng(8)
+    echo = (rng.standard_normal((6, 40)) + 1j * rng.standard_normal((6, 40))).astype(np.complex64)
+    level = np.linspace(0.1, 2.0, 40, dtype=np.float32)
+    coupled = np.array([True, False, True, True, False, True])
+    out = []
+    for path in ("numpy", "numba"):
+        monkeypatch.setenv("SIMRIG_US_KERNELS", path)
+        iq = echo.copy()
+        _add_electronic_noise(iq, np.random.default_rng(5), level, coupled)
+        out.append(iq)
+    assert out[0].tobytes() == out[1].tobytes()
+    assert (out[1][coupled] != echo[coupled]).all() and (out[1][~coupled] == echo[~coupled]).all()
