@@ -120,6 +120,9 @@ class OperatorSpec:
     restart: RestartPolicy
     start_timeout_s: float
     line: int
+    health_timeout_s: float | None = None
+    """Kill (then restart per policy) a running instance whose status heartbeats (every 0.5 s)
+    stopped for this long: a frozen process keeps its liveliness token. None: no such check."""
 
     @property
     def reads_device(self) -> bool:
@@ -341,6 +344,7 @@ class _OperatorModel(BaseModel):
     outputs: Annotated[dict[str, Key], BeforeValidator(_none_as_empty)] = {}
     restart: _RestartModel = _RestartModel.model_validate({})
     start_timeout_s: StrictFloat = Field(30.0, gt=0)
+    health_timeout_s: StrictFloat | StrictInt | None = Field(None, gt=0)
 
 
 class _RecordModel(BaseModel):
@@ -1056,6 +1060,7 @@ def _assemble(d: _Draft, record: RecordSpec | None, *, path: Path | None, text: 
                                   backoff_s=float(model.restart.backoff_s)),
             start_timeout_s=float(model.start_timeout_s),
             line=line,
+            health_timeout_s=None if model.health_timeout_s is None else float(model.health_timeout_s),
         )
     device = any(spec.reads_device for spec in operators.values())
     return Flow(
@@ -1199,6 +1204,7 @@ def _unloaded_spec(model: _OperatorModel, inputs: dict[str, InputSpec], *, line:
         restart=RestartPolicy(policy=model.restart.policy, max_restarts=model.restart.max,
                               backoff_s=float(model.restart.backoff_s)),
         start_timeout_s=float(model.start_timeout_s), line=line,
+        health_timeout_s=None if model.health_timeout_s is None else float(model.health_timeout_s),
     )
 
 

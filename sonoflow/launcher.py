@@ -66,6 +66,8 @@ class StatusBoard:
     rate_hz: dict[str, tuple[float, float]] = field(default_factory=dict)
     """Messages per second in and out, over the last status period or so."""
     _prev: dict[str, tuple[float, int, int]] = field(default_factory=dict)
+    seen_at: dict[str, float] = field(default_factory=dict)
+    """When each operator's latest status came (monotonic s): its heartbeat, for health timeouts."""
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_status(self, sample: zenoh.Sample) -> None:
@@ -76,6 +78,7 @@ class StatusBoard:
         op = status.id
         with self.lock:
             self.latest[op] = status
+            self.seen_at[op] = now
             prev = self._prev.get(op)
             n_in, n_out = status.received, status.emitted
             if prev is not None and now - prev[0] >= 0.4:
@@ -381,7 +384,30 @@ class Launcher:
                 return False
             time.sleep(0.02)
 
+    def _check_health(self, now: float) -> None:
+        """SIGKILL a running instance whose heartbeats stopped for its ``health_timeout_s`` (a frozen
+        process keeps its liveliness token); ``_reap`` then applies its restart policy. Only once
+        this instance has sent a status: before that its start deadline applies."""
+        if self.stop_reason:
+            return
+        for c in self.children.values():
+            limit = c.spec.health_timeout_s if c.spec else None
+            if limit is None or not c.running or c.proc is None:
+                continue
+            with self.board.lock:
+                status, seen = self.board.latest.get(c.id), self.board.seen_at.get(c.id)
+            if status is None or seen is None or status.instance != c.instance or seen < c.started_at:
+                continue
+            if now - seen > limit:
+                self.console.line(f"[{c.id}] no status for {now - seen:.1f} s, over its health timeout of "
+                                  f"{limit:g} s: killing it")
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                with self.board.lock:
+                    self.board.seen_at.pop(c.id, None)  # one kill per silence
+
     def _reap(self, now: float) -> None:
+        self._check_health(now)
         for c in self.children.values():
             if c.restart_at is not None and now >= c.restart_at:
                 c.restart_at = None

@@ -412,9 +412,16 @@ class Node:
         return fired > 0
 
     def _blocked_on(self) -> str:
-        """Which inputs the stamp merge waits for (for the status block of a stalled sim flow)."""
+        """Which inputs the stamp merge waits for, and whose outputs they are (for the status block
+        of a stalled sim flow: ``input command (from planner)``). Held back are other inputs' messages
+        or a tick (a robot's tick waits for its one data input: nothing else is queued then)."""
         waiting = [p for p, st in self.consumed.items() if not st.in_merge and self.host.merge.pending(p) == 0]
-        return "input " + ", ".join(waiting) if waiting and any(st.in_merge for st in self.consumed.values()) else ""
+        held = (any(st.in_merge for st in self.consumed.values())
+                or any(self.host.merge.pending(p) for p in self.timers.periods_ns))
+        if not waiting or not held:
+            return ""
+        return "input " + ", ".join(f"{p} (from {self.spec.inputs[p].operator or self.spec.inputs[p].key})"
+                                    for p in waiting)
 
     def _send_acks(self) -> None:
         if not self.sim:
