@@ -21,7 +21,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from simrig.ops.common import PROBE_FRAME, SubjectConfig, pose_from_msg
-from simrig.ultrasound import ProbeGeometry, draw_session_settings, render_frame
+from simrig.ultrasound import ProbeGeometry, draw_session_settings, probe_pose, render_frame
+from simrig.us import kernels
 from sonoflow.messages import (
     Image,
     PoseStamped,
@@ -64,6 +65,12 @@ class UsEmulator(Operator):
             rng = np.random.default_rng(np.random.SeedSequence([int(subject_seed) % 2**63, cfg.session, 0x5E55]))
             probe = draw_session_settings(probe, rng)
         self.probe = probe
+        if kernels.enabled():
+            # Load the compiled kernels (simrig/us/kernels.py) now rather than on the first frame:
+            # numba's import and cache load take about a second, a late first frame in a live flow.
+            # No noise draw: ctx.rng is untouched, so the frames are the same as without it.
+            y_m = self.patient.ground_truth()["spinous_y_m"]["L3"]
+            render_frame(self.patient, probe_pose(self.patient, y_m), probe, force_n=5.0)
         self._first_stamp_ns: int | None = None
         self._world_from_probe: np.ndarray | None = None
         self._force_n = 0.0

@@ -68,11 +68,14 @@ def display_points(  # pragma: no cover - compiled; checked against the numpy pa
     y: np.ndarray,  # out float32
     z: np.ndarray,  # out float32
     keep: np.ndarray,  # out bool (lines, n_samples): ... and whether it is below the skin
+    wave: np.ndarray,  # out float32 (lines, n_samples): the fibres' waviness phase (speckle._fascicle_bucket)
 ) -> None:
     """:func:`simrig.us.properties._display_block` up to the scatter, for every line: the tissue
     shown at each display sample and the undeformed point it comes from."""
     n_lines, n_samples = labels.shape
     n_phys = steps.size
+    wave_k = np.float32(2.0 * np.pi / 0.023)
+    f140 = np.float32(140.0)
     lab_r = np.empty(n_phys, dtype=np.int8)
     arrival = np.empty(n_phys, dtype=np.int64)
     bins = np.empty(n_phys, dtype=np.int64)
@@ -116,10 +119,15 @@ def display_points(  # pragma: no cover - compiled; checked against the numpy pa
             t_phys -= gel
             s = t_phys * ratio if t_phys < knee else t_phys + ind
             d32 = np.float32(g + np.float64(s))
-            x[line, i] = o_x + d32 * u_x
-            y[line, i] = o_y + d32 * u_y
+            xv = o_x + d32 * u_x
+            yv = o_y + d32 * u_y
+            x[line, i] = xv
+            y[line, i] = yv
             z[line, i] = o_z + d32 * u_z
             keep[line, i] = t_phys >= np.float32(0.0)
+            phase = yv * wave_k
+            phase += xv * f140
+            wave[line, i] = phase
 
 
 @_jit

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -396,18 +395,14 @@ def _display_frame(
     shape = labels.shape
     x, y, z = (np.empty(shape, dtype=np.float32) for _ in range(3))
     keep = np.empty(shape, dtype=bool)
+    wave = np.empty(shape, dtype=np.float32)
     kernels.impl().display_points(
         steps, gel32, sup32, ind32, lab_s, int(TissueId.GEL), np.float32(1.0 / du), du, tab.slowness_fixed,
         tab.tof_bits, one - 1 - round(1e-9 * one), 2.0**-tab.tof_bits, tab.speed_ratio, gap, o32, u32,
-        labels, x, y, z, keep,
+        labels, x, y, z, keep, wave,
     )
-    # The fibres' waviness phase and its sin as in speckle._fascicle_bucket (numpy's float32 sin).
-    if fascicle:
-        wave = y * np.float32(2.0 * math.pi / 0.023)
-        wave += x * np.float32(140.0)
+    if fascicle:  # the fibres' waviness: numpy's float32 sin, as in speckle._fascicle_bucket
         np.sin(wave, out=wave)
-    else:
-        wave = x
     kernels.impl().speckle_points(
         x, y, z, labels, keep, tab.occupancy_u16, np.ascontiguousarray(tab.inv_cell), _speckle_table(seed),
         _seed32(seed), fascicle, wave, striated, np.ascontiguousarray(amp, dtype=np.float32),
