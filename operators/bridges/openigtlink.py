@@ -82,7 +82,12 @@ def parse_header(raw: bytes | bytearray | memoryview) -> IgtlHeader:
 
 class IgtlReader:
     """Reads whole messages from a socket whose timeout is short, keeping a partial message across
-    timeouts, so the caller can check for a stop between reads without losing bytes."""
+    timeouts, so the caller can check for a stop between reads without losing bytes.
+
+    The body buffer grows with the bytes that arrive (doubling from ``FIRST_BODY_BYTES``), so a header
+    that declares a huge body costs memory only once that many bytes really come."""
+
+    FIRST_BODY_BYTES = 1 << 20
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -95,23 +100,32 @@ class IgtlReader:
         """The next complete (header, body), or None if the socket timed out first."""
         try:
             if self._parsed is None:
-                self._fill(memoryview(self._header))
+                self._fill_header()
                 self._parsed = parse_header(self._header)
-                self._body = bytearray(self._parsed.body_size)  # fresh: the pixels handed on view it
+                self._body = bytearray(min(self._parsed.body_size, self.FIRST_BODY_BYTES))  # fresh: pixels view it
                 self._have = 0
-            self._fill(memoryview(self._body))
+            self._fill_body(self._parsed.body_size)
         except TimeoutError:
             return None
         result = (self._parsed, self._body)
         self._parsed, self._have = None, 0
         return result
 
-    def _fill(self, buf: memoryview) -> None:
-        while self._have < len(buf):
-            n = self.sock.recv_into(buf[self._have:])
-            if n == 0:
-                raise ConnectionClosed("the server closed the connection")
-            self._have += n
+    def _recv_into(self, buf: bytearray) -> None:
+        n = self.sock.recv_into(memoryview(buf)[self._have:])  # the view is gone before buf may grow
+        if n == 0:
+            raise ConnectionClosed("the server closed the connection")
+        self._have += n
+
+    def _fill_header(self) -> None:
+        while self._have < HEADER_SIZE:
+            self._recv_into(self._header)
+
+    def _fill_body(self, size: int) -> None:
+        while self._have < size:
+            if self._have == len(self._body):
+                self._body.extend(bytes(min(size, 2 * len(self._body)) - len(self._body)))
+            self._recv_into(self._body)
 
 
 @dataclass(frozen=True)

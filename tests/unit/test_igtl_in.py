@@ -145,3 +145,40 @@ def test_reader_keeps_partial_messages_across_timeouts_and_sees_the_close() -> N
     assert [head.message_type for head, _ in got] == ["IMAGE", "TRANSFORM"]
     assert np.array_equal(parse_image(*got[0]).pixels, frame(1, 30, 40))
     assert timeouts > 0  # the pauses were seen, and nothing was lost across them
+
+
+def test_a_huge_declared_body_costs_memory_only_for_the_bytes_that_come() -> None:
+    import tracemalloc
+
+    declared = 200 * 1024 * 1024
+    raw = struct.pack("> H 12s 20s II Q Q", 1, b"IMAGE", b"dev", 0, 0, declared, 0)
+    ours, theirs = socket.socketpair()
+    ours.settimeout(5)
+    reader = IgtlReader(ours)
+    writer = threading.Thread(target=lambda: (theirs.sendall(raw + bytes(3_000_000)), theirs.close()))
+    tracemalloc.start()
+    try:
+        writer.start()
+        with pytest.raises(ConnectionClosed):
+            reader.read()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+        writer.join()
+        ours.close()
+    assert reader._have == 3_000_000  # every byte that came was kept
+    assert peak < 16 * 1024 * 1024, peak  # not the 200 MiB the header declared
+
+
+def test_a_body_larger_than_the_first_buffer_arrives_whole() -> None:
+    pixels = (np.arange(3 * 1024 * 700) % 251).astype(np.uint8).reshape(1, 1024, 2100)
+    packed = pyigtl.ImageMessage(pixels, device_name="big").pack()
+    ours, theirs = socket.socketpair()
+    ours.settimeout(5)
+    writer = threading.Thread(target=lambda: (theirs.sendall(packed), theirs.close()))
+    writer.start()
+    head, body = IgtlReader(ours).read() or (None, b"")
+    writer.join()
+    ours.close()
+    assert head is not None and head.body_size == len(body) == len(packed) - 58 > IgtlReader.FIRST_BODY_BYTES
+    assert np.array_equal(parse_image(head, body).pixels, pixels[0])
