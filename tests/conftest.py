@@ -42,6 +42,20 @@ def repo() -> Path:
     return REPO
 
 
+#: The rig sweep that tests only read (tests/integration/test_rig_flow.py, test_ros2_interop.py).
+RIG_SWEEP_SHORT = ("--set", "planner.length_mm=30", "--set", "planner.speed_mm_s=40")
+
+
+@pytest.fixture(scope="session")
+def rig_sweep_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """flows/rig_sweep.yaml with :data:`RIG_SWEEP_SHORT`, recorded once per session: one rig flow
+    fewer (start-up, physics and emulator) for each module that reads it."""
+    rec = tmp_path_factory.mktemp("rig-sweep") / "sweep.mcap"
+    result = run_cli("run", "flows/rig_sweep.yaml", *RIG_SWEEP_SHORT, "--record", str(rec), timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return rec
+
+
 _STARTS_PROCESSES = ("run_cli(", "sonoflow_cmd(", "subprocess.Popen(", "RobotSim(")
 
 

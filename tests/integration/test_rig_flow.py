@@ -11,17 +11,14 @@ import pytest
 
 from sonoflow.mcapio import read_recording
 from sonoflow.messages import array_from_image, decode
-from tests.conftest import run_cli
+from tests.conftest import RIG_SWEEP_SHORT, run_cli
 
-SHORT = ("--set", "planner.length_mm=30", "--set", "planner.speed_mm_s=40")
+SHORT = RIG_SWEEP_SHORT
 
 
 @pytest.fixture(scope="module")
-def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    rec = tmp_path_factory.mktemp("rig") / "sweep.mcap"
-    result = run_cli("run", "flows/rig_sweep.yaml", *SHORT, "--record", str(rec), timeout=300)
-    assert result.returncode == 0, result.stderr
-    return rec
+def sweep(rig_sweep_recording: Path) -> Path:
+    return rig_sweep_recording  # tests/conftest.py: recorded once, shared with the ROS 2 interop tests
 
 
 def messages(rec: Path, key: str) -> list:

@@ -101,11 +101,8 @@ def _compare_all(path: Path, schema_text: Any) -> dict[str, int]:
 
 
 @pytest.fixture(scope="module")
-def rig_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    rec = tmp_path_factory.mktemp("ros2") / "rig.mcap"
-    result = run_cli("run", "flows/rig_sweep.yaml", "--set", "planner.length_mm=10", "--record", str(rec))
-    assert result.returncode == 0, result.stderr[-3000:]
-    return rec
+def rig_recording(rig_sweep_recording: Path) -> Path:
+    return rig_sweep_recording  # tests/conftest.py: the rig sweep recorded once per session
 
 
 def test_recorded_schemas_are_ros2_text() -> None:
