@@ -2,9 +2,9 @@
 
 Started by the launcher (or a compose service) as ``python -m sonoflow.node FLOW --operator ID
 --connect ENDPOINT``. Subscriber callbacks only queue raw bytes; decoding, the operator and
-publishing run on the main thread, in the order the stamp merge releases messages (in wall time,
-an operator without timers or inputs of a set ``queue_size`` handles samples on Zenoh's thread
-instead, to save a thread hop).
+publishing run on the main thread, in the order the stamp merge releases messages. In wall time
+that also bounds memory: a slow operator's input queues drop the oldest (``queue_size``, counted),
+where handling on Zenoh's callback thread would let zenoh-python's channel grow without limit.
 
 In sim time the node acknowledges what its operator handled on each input, and its publishers
 wait for their consumers' acknowledgements (``transport.FlowControl``): the flow runs as fast as
@@ -25,14 +25,14 @@ import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
 
 from sonoflow.errors import MessageError, SonoflowError
-from sonoflow.flow import DEFAULT_QUEUE_SIZE, Flow, OperatorSpec, load_flow
+from sonoflow.flow import Flow, OperatorSpec, load_flow
 from sonoflow.host import Output, SourceRunner, host_for
 from sonoflow.messages import decode
 from sonoflow.operator import Source
@@ -98,9 +98,6 @@ class Inbox:
         self.ports: dict[str, PortQueue] = {}
         self.control: deque[Control] = deque()
         self.stop_requested = False
-        self.handler: Callable[[str, bytes, bytes | None], None] | None = None
-        """Set while a wall-time operator without timers runs: samples are handled on Zenoh's
-        thread, under ``cond``, instead of waking the main thread (that hand-off cost ~100 us a hop)."""
 
     def add_port(self, port: str, key: str, maxlen: int | None) -> None:
         self.ports[port] = PortQueue(key=key, maxlen=maxlen)
@@ -109,10 +106,6 @@ class Inbox:
         attachment = raw_attachment(sample)
         payload = sample.payload.to_bytes()
         with self.cond:
-            if self.handler is not None:
-                self.handler(port, payload, attachment)
-                self.cond.notify()
-                return
             queue = self.ports[port]
             if queue.maxlen is not None and len(queue.items) >= queue.maxlen:
                 queue.items.popleft()
@@ -341,10 +334,8 @@ class Node:
         try:
             if self.sim:
                 self._run_sim(stop_event)
-            elif self.timers.periods_ns or self._sized_inputs():
-                self._run_with_timers(stop_event)
             else:
-                self._run_inline(stop_event)
+                self._run_wall(stop_event)
         finally:
             if self.source is not None and not self.source.stop():
                 self.log.warning("source thread did not return within 5 s of the stop; leaving it behind")
@@ -470,45 +461,13 @@ class Node:
         self._publish(self.host.end_input(port))
 
     # -- wall time --------------------------------------------------------------------------------
-    def _run_inline(self, stop_event: threading.Event) -> None:
-        """Data inputs only: handle each sample on the thread that received it, in order."""
-        failure: list[BaseException] = []
-
-        def handle(port: str, payload: bytes, raw_att: bytes | None) -> None:
-            if failure or self.host.finished:
-                return
-            try:
-                self._on_raw(port, payload, raw_att)
-            except Exception as exc:  # raised again on the main thread, which reports and exits
-                failure.append(exc)
-
-        cond = self.inbox.cond
-        with cond:
-            for port, payload, raw_att, _ in self.inbox.drain_data():  # what came before the start signal
-                self._on_raw(port, payload, raw_att)
-            self.inbox.handler = handle
-            try:
-                while not (self.host.finished or failure):
-                    if stop_event.is_set() or self.inbox.stop_requested or self._source_ended():
-                        self.host.ctx.finish()
-                        break
-                    cond.wait(STATUS_PERIOD_S)
-                    self.publish_status()
-            finally:
-                self.inbox.handler = None
-        if failure:
-            raise failure[0]
-
-    def _sized_inputs(self) -> list[str]:
-        """Wall time: data inputs with a ``queue_size`` of their own. Inline handling cannot bound
-        them: behind a busy handler zenoh-python's callback thread queues without limit, so a 10 Hz
-        consumer of 30 Hz frames with ``queue_size: 1`` saw every frame, ever later
-        (sonoflow/faults/load.py). Their samples take the main thread's bounded queues instead."""
-        return [p for p in self.consumed if self.spec.inputs[p].queue_size != DEFAULT_QUEUE_SIZE]
-
-    def _run_with_timers(self, stop_event: threading.Event) -> None:
+    def _run_wall(self, stop_event: threading.Event) -> None:
         """Ticks fire on the wall clock; data late by more than LATENESS_NS no longer holds them
-        back (a frozen producer must not freeze a robot's control loop)."""
+        back (a frozen producer must not freeze a robot's control loop). Every sample comes through
+        the bounded input queues, so an operator slower than its input drops (and counts) the oldest
+        instead of falling ever further behind: handled inline on zenoh-python's callback thread, a
+        10 Hz consumer of 30 Hz frames saw every frame, 13 s late, and its memory grew 114 -> 209 MB
+        in 20 s (sonoflow/faults/load.py, benchmarks/bench_load.py --default-queue)."""
         data_ports = [p for p in self.consumed if self.spec.inputs[p].ordered]
         self.timers.start()
         while not self.host.finished:
