@@ -272,6 +272,10 @@ def _read_wall(watch: _RigWatch, windows: list[tuple[int, int]], problems: list[
         # The planner's last command before it froze; after SIGCONT its timer catches up, and the
         # commands of the missed ticks come late with stamps inside the window.
         last_ns = max((s for s in commands if s <= stop_ns), default=stop_ns)
+        in_effect = [m for _, s, m, _ in modes if s <= last_ns]
+        if in_effect and in_effect[-1] != "track":
+            hidden += 1  # already holding (or idle) when the planner froze: nothing new to see
+            continue
         hold_ns = next((s for _, s, m, _ in modes if m == "hold" and s >= last_ns), None)
         if hold_ns is None or hold_ns > cont_ns + 1_000_000_000:
             problems.append(f"stop {index + 1}: the robot did not hold while the planner was stopped")
