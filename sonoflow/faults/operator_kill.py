@@ -20,6 +20,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -78,24 +79,29 @@ def torch_import_s() -> float:
         return float("nan")
 
 
-def run(profile: str = "quick", *, measure_torch: bool = True) -> ScenarioResult:
-    kills = KILLS[profile]
-    rng = np.random.default_rng(SEED)
-    name = f"faultkill{os.getpid()}"
-    result = ScenarioResult(
-        scenario=NAME,
-        injected=f"SIGKILL of the filter (Butterworth, restart on-failure, backoff 0) at a seeded random "
-                 f"output message, {kills} times",
-        reaction="",
-    )
-    problems = result.problems
-    restart_s: list[float] = []
-    exit_seen_s: list[float] = []
+VARIANT_KILLS = {"quick": 1, "full": 3}
+"""Kills in each variant pass (a fresh interpreter per restart; a wall flow), reported as figures."""
+
+
+@dataclass
+class _Pass:
+    """One flow, ``kills`` SIGKILLs of its filter: what was measured and what went wrong."""
+
+    restart_s: list[float] = field(default_factory=list)
+    exit_seen_s: list[float] = field(default_factory=list)
+    restarted_logged: int = 0
+    figures: dict[str, float | int | str] = field(default_factory=dict)
+
+
+def _kill_pass(kills: int, rng: np.random.Generator, run_args: tuple[str, ...], problems: list[str],
+               tag: str = "") -> _Pass:
+    name = f"faultkill{os.getpid()}{tag}"
+    out = _Pass()
     with tempfile.TemporaryDirectory(prefix="sonoflow-faults-") as tmp:
         workdir = Path(tmp)
         rec = workdir / "rec.mcap"
         text = FLOW.format(name=name, seed=SEED, kills=kills, queue=QUEUE_SIZE)
-        with running_flow(workdir, name, text, "--record", str(rec), "--grace", "2") as flow:
+        with running_flow(workdir, name, text, "--record", str(rec), "--grace", "2", *run_args) as flow:
             outputs = _Counter()
             flow.subscribe(f"{name}/filter/filtered", outputs.on_sample)
             if flow.wait_token("filter", alive=True, after_s=0.0, timeout_s=90) is None:
@@ -116,41 +122,70 @@ def run(profile: str = "quick", *, measure_torch: bool = True) -> ScenarioResult
                     problems.append(f"kill {index + 1}: the filter was not restarted within 60 s")
                     break
                 if gone is not None:
-                    exit_seen_s.append(gone - t_kill)
-                restart_s.append(ready - t_kill)
-                new_pid = flow.pid_of("filter")
-                if new_pid == pid:
+                    out.exit_seen_s.append(gone - t_kill)
+                out.restart_s.append(ready - t_kill)
+                if flow.pid_of("filter") == pid:
                     problems.append(f"kill {index + 1}: the same pid {pid} is still the filter")
             if not outputs.wait_for(outputs.count + 20, 60):
                 problems.append("the last restarted filter emitted nothing")
             code = flow.stop()
             log = flow.log()
-        restarted = log.count("[filter] restarting (restart ")
+        out.restarted_logged = log.count("[filter] restarting (restart ")
         if code != 0:
             problems.append(f"the run exited {code} (expected 0: the last filter instance ended well)")
-        if restarted != len(restart_s):
-            problems.append(f"the launcher says it restarted the filter {restarted} times, we saw {len(restart_s)}")
-        figures = _recording_figures(rec, name, problems)
-    figures = {
+        if out.restarted_logged != len(out.restart_s):
+            problems.append(f"the launcher says it restarted the filter {out.restarted_logged} times, "
+                            f"we saw {len(out.restart_s)}")
+        out.figures = _recording_figures(rec, name, problems, bound_lost=not run_args or "--no-zygote" in run_args)
+    return out
+
+
+def run(profile: str = "quick", *, measure_torch: bool = True, variants: bool = True) -> ScenarioResult:
+    kills = KILLS[profile]
+    rng = np.random.default_rng(SEED)
+    result = ScenarioResult(
+        scenario=NAME,
+        injected=f"SIGKILL of the filter (Butterworth, restart on-failure, backoff 0) at a seeded random "
+                 f"output message, {kills} times in a sim flow"
+                 + (f"; {VARIANT_KILLS[profile]} more each without the zygote and in a wall flow" if variants else ""),
+        reaction="",
+    )
+    main = _kill_pass(kills, rng, (), result.problems)
+    restart_s = main.restart_s
+    figures: dict[str, float | int | str] = {
         "kills": len(restart_s),
-        "restarts logged": restarted,
-        "kill→token gone max (s)": round(max(exit_seen_s, default=float("nan")), 3),
+        "restarts logged": main.restarted_logged,
+        "kill→token gone max (s)": round(max(main.exit_seen_s, default=float("nan")), 3),
         "kill→ready median (s)": round(percentile(restart_s, 0.5), 3),
         "kill→ready max (s)": round(max(restart_s, default=float("nan")), 3),
-        **figures,
+        **main.figures,
     }
     worst = max(restart_s, default=float("inf"))
     figures[f"target restart ≤ {RESTART_TARGET_S:g} s"] = (
         f"{'pass' if worst <= RESTART_TARGET_S else 'FAIL'} (max {worst:.3f} s)")
+    if variants:
+        # Measured, not judged: what the zygote saves, and what a wall flow loses while the filter is down.
+        side: list[str] = []
+        plain = _kill_pass(VARIANT_KILLS[profile], rng, ("--no-zygote",), side, tag="p")
+        figures["no zygote: kill→ready max (s)"] = round(max(plain.restart_s, default=float("nan")), 3)
+        wall = _kill_pass(VARIANT_KILLS[profile], rng, ("--clock", "wall"), side, tag="w")
+        figures["wall: kill→ready max (s)"] = round(max(wall.restart_s, default=float("nan")), 3)
+        figures["wall: lost stamps"] = wall.figures.get("lost stamps", "?")
+        figures["wall: lost (ms of stamps)"] = wall.figures.get("lost (ms of stamps)", "?")
+        figures["wall: recording complete"] = wall.figures.get("recording complete", "?")
+        if side:
+            figures["variant problems"] = "; ".join(side)
     if measure_torch:
         figures["torch import, fresh interpreter (s)"] = round(torch_import_s(), 2)
     result.figures = figures
-    result.ok = not problems
+    result.ok = not result.problems
     result.reaction = (
         f"restarted {len(restart_s)}/{kills} times (pids new each time); recording "
         f"{'complete' if figures.get('recording complete') == 'yes' else 'NOT complete'}; "
         f"{figures.get('lost stamps', '?')} source stamps lost, {figures.get('stamps handled twice', '?')} "
         f"handled twice (re-sent after the kill)"
+        + (f"; in a wall flow {figures['wall: lost stamps']} stamps lost while the filter was down"
+           if variants else "")
     )
     return result
 
@@ -164,8 +199,11 @@ def _kill(flow: RunningFlow, operator: str) -> tuple[float, int] | None:
     return t_kill, pid
 
 
-def _recording_figures(rec: Path, ns: str, problems: list[str]) -> dict[str, float | int | str]:
-    """What the recording kept: complete or not, lost and repeated source stamps, the recorded gap."""
+def _recording_figures(rec: Path, ns: str, problems: list[str], *, bound_lost: bool = True
+                       ) -> dict[str, float | int | str]:
+    """What the recording kept: complete or not, lost and repeated source stamps, the recorded gap.
+    ``bound_lost``: sim time, where only the in-flight window may be lost (a wall flow loses what
+    came while the filter was down)."""
     from sonoflow.errors import SonoflowError
     from sonoflow.mcapio import read_recording
 
@@ -185,7 +223,7 @@ def _recording_figures(rec: Path, ns: str, problems: list[str]) -> dict[str, flo
     missed_meta = recording.metadata.get("sonoflow.missed", {}).get(f"{ns}/filter/filtered", "?")
     period_ns = int(np.median(np.diff(sorted(set(source))))) if len(set(source)) > 1 else 0
     kills = instances - 1
-    if len(lost) > max(kills, 1) * QUEUE_SIZE:
+    if bound_lost and len(lost) > max(kills, 1) * QUEUE_SIZE:
         problems.append(f"{len(lost)} source stamps were never filtered: more than the {QUEUE_SIZE} in flight "
                         f"per kill")
     return {

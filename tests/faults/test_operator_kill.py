@@ -11,7 +11,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_a_killed_filter_is_restarted_every_time_and_the_recording_keeps_its_stamps() -> None:
-    result = operator_kill.run("quick", measure_torch=False)
+    result = operator_kill.run("quick", measure_torch=False, variants=False)  # variants: figures only
     assert result.ok, result.problems
     assert result.figures["kills"] == operator_kill.KILLS["quick"]
     assert result.figures["restarts logged"] == operator_kill.KILLS["quick"]
