@@ -33,7 +33,10 @@ public function so tests can check it alone; sources and ranges in each module's
 Uncoupled lines (face off the skin by more than the gel bridges) and a probe pressing with less
 than ``contact_force_n`` give no signal: black.
 
-:func:`render_frame` (``render.py``) runs the stages vectorised over all scanlines;
+:func:`render_frame` (``render.py``) runs the stages vectorised over all scanlines, the
+per-sample loops (display grid and speckle, echo chain, side slices, reverberation, noise) in
+numba kernels when numba is installed (``kernels.py``: the same bytes as the numpy path, which
+``SIMRIG_US_KERNELS=numpy`` selects);
 :func:`render_frame_reference` (``reference.py``) is a plain per-scanline loop of the same
 model, written separately, for benchmarks and for checking the fast path.  Phantoms, including
 the planning chapter's (seed Fig. 8.1, Table 8.1), are in ``phantoms.py``; image statistics for
