@@ -1,40 +1,18 @@
-"""What the benchmarks read from /proc about the processes of a flow: CPU time, argv, children."""
+"""What the benchmarks read from /proc about the processes of a flow: CPU time, argv, children.
+
+The readers live in ``sonoflow.procfs`` (the load scenario of ``sonoflow doctor`` needs them too, and
+the runtime never imports from benchmarks/); they are re-exported here under the names the
+benchmark scripts import. Only the CPU description is the benchmarks' own.
+"""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-CLOCK_TICK_NS = 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+from sonoflow.procfs import CLOCK_TICK_NS, cmdline, cpu_ns, descendants, rss_bytes, stop_group
 
-
-def cpu_ns(pid: int) -> int | None:
-    """utime + stime of ``pid`` (clock-tick resolution), None once it is gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_NS
-
-
-def cmdline(pid: int) -> list[str]:
-    """argv of ``pid``; a process forked from the zygote shows its argv as one title, split here alike."""
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").split()
-    except OSError:
-        return []
-
-
-def descendants(pid: int) -> list[int]:
-    """``pid`` and every process below it."""
-    out = [pid]
-    try:
-        for task in os.listdir(f"/proc/{pid}/task"):
-            for child in Path(f"/proc/{pid}/task/{task}/children").read_text().split():
-                out += descendants(int(child))
-    except OSError:
-        pass
-    return out
+__all__ = ["CLOCK_TICK_NS", "cmdline", "cpu_model", "cpu_ns", "descendants", "rss_bytes", "stop_group"]
 
 
 def cpu_model() -> str:

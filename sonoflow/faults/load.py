@@ -42,6 +42,7 @@ from sonoflow.faults import ScenarioResult
 from sonoflow.launcher import runtime_file
 from sonoflow.mcapio import MISSED_METADATA, read_recording
 from sonoflow.messages import stamp_ns_from_cdr
+from sonoflow.procfs import cmdline, cpu_ns, descendants, rss_bytes, stop_group
 from sonoflow.protocol import RECORDER_ID, status_key
 from sonoflow.transport import open_client, raw_attachment, unpack_attachment
 
@@ -192,35 +193,6 @@ class Probe:
 # Processes.
 
 
-def rss_bytes(pid: int) -> int | None:
-    """Resident set size of ``pid`` (VmRSS), None once it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
-def _cmdline(pid: int) -> list[str]:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").split()
-    except OSError:
-        return []
-
-
-def _descendants(pid: int) -> list[int]:
-    out = [pid]
-    try:
-        for task in os.listdir(f"/proc/{pid}/task"):
-            for child in Path(f"/proc/{pid}/task/{task}/children").read_text().split():
-                out += _descendants(int(child))
-    except OSError:
-        pass
-    return out
-
-
 def process_name(argv: list[str]) -> str:
     """Which part of the flow a process is, from its argv (a zygote fork shows it as its title)."""
     if "sonoflow.recorder" in argv:
@@ -231,15 +203,6 @@ def process_name(argv: list[str]) -> str:
         return "zygote"
     module = next((a for a in argv if a.startswith("sonoflow.")), "")
     return f"process {module}".rstrip()
-
-
-def cpu_ns(pid: int) -> int | None:
-    """utime + stime of ``pid`` (clock-tick resolution), None once it is gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return (int(fields[11]) + int(fields[12])) * (1_000_000_000 // os.sysconf("SC_CLK_TCK"))
 
 
 @dataclass
@@ -326,18 +289,6 @@ def _spawn_flow(flow_path: Path, record: Path, log: Path) -> subprocess.Popen[by
         )
 
 
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        with suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            with suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
 def _endpoint(namespace: str, launcher: subprocess.Popen[bytes], log: Path) -> str:
     marker = runtime_file(namespace)
     deadline = time.monotonic() + START_TIMEOUT_S
@@ -388,11 +339,11 @@ def run_load(seconds: float, *, stall_at_s: float | None, stall_s: float = STALL
                 if now > deadline:
                     raise RuntimeError(f"the load flow ran past {seconds + START_TIMEOUT_S:.0f} s:\n"
                                        f"{log.read_text(errors='replace')[-4000:]}")
-                for pid in _descendants(launcher.pid):
+                for pid in descendants(launcher.pid):
                     if pid not in tracks:
-                        tracks[pid] = ProcessTrack(process_name(_cmdline(pid)), pid)
+                        tracks[pid] = ProcessTrack(process_name(cmdline(pid)), pid)
                     elif tracks[pid].name.startswith(("zygote", "process")):  # a fork takes its title later
-                        tracks[pid].name = process_name(_cmdline(pid))
+                        tracks[pid].name = process_name(cmdline(pid))
                 for track in tracks.values():
                     if track.pid == stopped_pid:
                         continue  # /proc of a stopped process still reads, but keep the samples honest
@@ -422,7 +373,7 @@ def run_load(seconds: float, *, stall_at_s: float | None, stall_s: float = STALL
                 probe.close()
             if session is not None:
                 session.close()
-            _stop(launcher)
+            stop_group(launcher, timeout_s=15)
         assert probe is not None
         t_a = t_running or 0.0
         t_b = t_done or time.monotonic()
