@@ -33,8 +33,19 @@ from sonoflow.messages import Point as PointMsg
 from sonoflow.operator import Context, Operator, Yields
 
 
-def _ended(first_ns: int | None, stamp_ns: int, duration_s: float) -> bool:
-    return first_ns is not None and stamp_ns - first_ns >= duration_s * 1e9
+class _Span:
+    """A source's run: ``duration_s`` from the stamp of its first tick (wall-time ticks, so the
+    run lasts that long in real time however late the source started)."""
+
+    def __init__(self, duration_s: float) -> None:
+        self.duration_s = duration_s
+        self.first_ns: int | None = None
+
+    def ended(self, stamp_ns: int) -> bool:
+        """Whether ``stamp_ns`` falls past the run; the first stamp seen starts it."""
+        if self.first_ns is None:
+            self.first_ns = stamp_ns
+        return stamp_ns - self.first_ns >= self.duration_s * 1e9
 
 
 class LoadRig(Operator):
@@ -50,13 +61,11 @@ class LoadRig(Operator):
     outputs = {"wrench": WrenchStamped, "command": ProbeCommand}
 
     def setup(self, ctx: Context) -> None:
-        self._first_ns: int | None = None
+        self._span = _Span(ctx.config.duration_s)
 
     def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
         stamp_ns = stamp_ns_of(msg) or 0
-        if self._first_ns is None:
-            self._first_ns = stamp_ns
-        if _ended(self._first_ns, stamp_ns, ctx.config.duration_s):
+        if self._span.ended(stamp_ns):
             ctx.finish()
             return
         if port == "force_tick":
@@ -90,13 +99,11 @@ class LoadCamera(Operator):
         cfg = ctx.config
         self._frames = [ctx.rng.integers(0, 256, size=(cfg.height, cfg.width), dtype=np.uint8)
                         for _ in range(cfg.distinct_frames)]
-        self._first_ns: int | None = None
+        self._span = _Span(ctx.config.duration_s)
 
     def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
         stamp_ns = stamp_ns_of(msg) or 0
-        if self._first_ns is None:
-            self._first_ns = stamp_ns
-        if _ended(self._first_ns, stamp_ns, ctx.config.duration_s):
+        if self._span.ended(stamp_ns):
             ctx.finish()
             return
         frame = self._frames[int(msg.index) % len(self._frames)]
