@@ -74,6 +74,7 @@ def display_points(  # pragma: no cover - compiled; checked against the numpy pa
     shown at each display sample and the undeformed point it comes from."""
     n_lines, n_samples = labels.shape
     n_phys = steps.size
+    n_und = lab_s.shape[1]
     wave_k = np.float32(2.0 * np.pi / 0.023)
     f140 = np.float32(140.0)
     lab_r = np.empty(n_phys, dtype=np.int8)
@@ -93,8 +94,10 @@ def display_points(  # pragma: no cover - compiled; checked against the numpy pa
             if s < np.float32(0.0):
                 lab = np.int8(gel_label)
             else:
-                k = np.float32(np.floor(s * inv_du32))
-                lab = lab_s[line, np.int64(k)]
+                k = np.int64(np.float32(np.floor(s * inv_du32)))
+                # The caller looks up one sample more than the deepest it computes; the clamp
+                # only keeps a rounding surprise inside the array.
+                lab = lab_s[line, k if k < n_und else n_und - 1]
             lab_r[j] = lab
             arrival[j] = acc
             b = (acc + bias) >> np.int64(tof_bits)

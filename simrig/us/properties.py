@@ -378,7 +378,7 @@ def _display_frame(
     lab_s = np.ascontiguousarray(np.concatenate(undeformed, axis=0))
     # The deepest undeformed sample read is the last physical one's (the map is monotone).
     deepest = _compress(steps[-1:][None, :] - gel32[:, None], sup32[:, None], ind32[:, None])
-    need = int(np.floor(deepest * np.float32(1.0 / du)).max()) + 1
+    need = int(np.floor(deepest * np.float32(1.0 / du)).max()) + 2  # one to spare for rounding
     if need > lab_s.shape[1]:
         extra = (np.arange(lab_s.shape[1], need) + 0.5) * du
         deeper = medium.tissue_labels_xyz(*_points(origins, dirs, gap[:, None] + extra[None, :]))

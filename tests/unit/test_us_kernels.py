@@ -17,15 +17,17 @@ from simrig.us.tables import _tables
 pytest.importorskip("numba")
 
 
-def _both(monkeypatch: pytest.MonkeyPatch, medium: object, pose: object, probe: ProbeGeometry) -> list[tuple]:
+def _both(
+    monkeypatch: pytest.MonkeyPatch, medium: object, pose: object, probe: ProbeGeometry, force_n: float = 5.0
+) -> list[tuple]:
     """Properties, echo and frame from the numpy path, then from the kernels."""
     out = []
     for path in ("numpy", "numba"):
         monkeypatch.setenv("SIMRIG_US_KERNELS", path)
         assert kernels.enabled() == (path == "numba")
-        props = scanline_properties(medium, pose, probe, force_n=5.0)  # type: ignore[arg-type]
+        props = scanline_properties(medium, pose, probe, force_n=force_n)  # type: ignore[arg-type]
         echo = echo_amplitudes(props, medium.tissues, probe)  # type: ignore[attr-defined]
-        frame = render_frame(medium, pose, probe, force_n=5.0, noise_rng=np.random.default_rng(4))  # type: ignore[arg-type]
+        frame = render_frame(medium, pose, probe, force_n=force_n, noise_rng=np.random.default_rng(4))  # type: ignore[arg-type]
         out.append((props, echo, frame))
     return out
 
@@ -50,6 +52,19 @@ def test_kernels_give_the_numpy_paths_bytes_on_a_subject(monkeypatch: pytest.Mon
         assert f0.bmode.tobytes() == f1.bmode.tobytes()
         assert f0.bone_mask.tobytes() == f1.bone_mask.tobytes()
     assert mixed > 0
+
+
+def test_kernels_give_the_numpy_paths_bytes_pressed_hard(monkeypatch: pytest.MonkeyPatch) -> None:
+    """20 N squeezes the tissue: the display grid reads undeformed tissue below the first lookup."""
+    patient = Patient.from_seed(11)
+    probe = ProbeGeometry.linear()
+    pose = probe_pose(patient, patient.ground_truth()["spinous_y_m"]["L4"] + 0.015, "transverse")
+    (p0, e0, f0), (p1, e1, f1) = _both(monkeypatch, patient, pose, probe, force_n=20.0)
+    assert p0.indentation_m.max() > 5e-3
+    assert p0.labels.tobytes() == p1.labels.tobytes()
+    assert p0.speckle.tobytes() == p1.speckle.tobytes()
+    assert e0.tobytes() == e1.tobytes()
+    assert f0.bmode.tobytes() == f1.bmode.tobytes()
 
 
 def test_kernels_give_the_numpy_paths_bytes_on_a_phantom_without_fibres(monkeypatch: pytest.MonkeyPatch) -> None:
