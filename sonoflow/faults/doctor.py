@@ -19,6 +19,7 @@ SCENARIOS = {
     "operator-kill": "sonoflow.faults.operator_kill",
     "recorder-kill": "sonoflow.faults.recorder_kill",
     "operator-stop": "sonoflow.faults.operator_stop",
+    "router-kill": "sonoflow.faults.router_kill",
     "load": "sonoflow.faults.load",
 }
 """Scenario name -> module with ``run(profile) -> ScenarioResult``; a module not (yet) there is skipped."""

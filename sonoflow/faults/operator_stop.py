@@ -94,8 +94,8 @@ class _RigWatch:
     commands: int = 0
     last_command_ns: int = 0
     command_stamps: list[int] = field(default_factory=list)
-    modes: list[tuple[float, int, str, str]] = field(default_factory=list)
-    """(arrival, stamp_ns, mode, event) of every robot status."""
+    modes: list[tuple[int, int, str, str]] = field(default_factory=list)
+    """(arrival in wall-clock ns, stamp_ns, mode, event) of every robot status."""
     forces: list[tuple[int, int, float]] = field(default_factory=list)
     """(arrival in wall-clock ns, stamp_ns, |force| in N) of every wrench."""
     lag_s: float = 0.0
@@ -122,7 +122,7 @@ class _RigWatch:
 
         msg = decode(sample.payload.to_bytes(), "sonoflow_msgs/msg/RigStatus")
         with self.cond:
-            self.modes.append((time.monotonic(), stamp_ns_of(msg) or 0, str(msg.mode), str(msg.event)))
+            self.modes.append((time.time_ns(), stamp_ns_of(msg) or 0, str(msg.mode), str(msg.event)))
             self.cond.notify_all()
 
     def on_wrench(self, sample: Any) -> None:
