@@ -10,9 +10,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from sonoflow.procfs import CLOCK_TICK_NS, cmdline, cpu_ns, descendants, rss_bytes, stop_group
+from sonoflow.procfs import CLOCK_TICK_NS, cmdline, cpu_ns, cpu_pct, descendants, rss_bytes, stop_group
 
-__all__ = ["CLOCK_TICK_NS", "cmdline", "cpu_model", "cpu_ns", "descendants", "rss_bytes", "stop_group"]
+__all__ = ["CLOCK_TICK_NS", "cmdline", "cpu_model", "cpu_ns", "cpu_pct", "descendants", "rss_bytes", "stop_group"]
 
 
 def cpu_model() -> str:

@@ -57,6 +57,15 @@ def descendants(pid: int) -> list[int]:
     return out
 
 
+def cpu_pct(samples: list[tuple[float, int]], t_a: float, t_b: float) -> float:
+    """% of one core used between ``t_a`` and ``t_b`` (s), from ``(t_s, cpu_ns)`` samples of one
+    process: the first and the last sample inside the window; NaN with fewer than two."""
+    inside = [c for c in samples if t_a <= c[0] <= t_b]
+    if len(inside) < 2 or inside[-1][0] <= inside[0][0]:
+        return float("nan")
+    return (inside[-1][1] - inside[0][1]) / 1e9 / (inside[-1][0] - inside[0][0]) * 100
+
+
 def stop_group(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> None:
     """SIGTERM the process group of ``proc`` (started with ``start_new_session``), SIGKILL it after
     ``timeout_s``, and reap ``proc``; a group already gone is fine."""

@@ -42,7 +42,7 @@ from sonoflow.faults import ScenarioResult
 from sonoflow.launcher import runtime_file
 from sonoflow.mcapio import MISSED_METADATA, read_recording
 from sonoflow.messages import stamp_ns_from_cdr
-from sonoflow.procfs import cmdline, cpu_ns, descendants, rss_bytes, stop_group
+from sonoflow.procfs import cmdline, cpu_ns, cpu_pct, descendants, rss_bytes, stop_group
 from sonoflow.protocol import RECORDER_ID, status_key
 from sonoflow.transport import open_client, raw_attachment, unpack_attachment
 
@@ -221,10 +221,7 @@ class ProcessTrack:
 
     def cpu_pct(self, t_a: float, t_b: float) -> float:
         """% of one core between t_a and t_b."""
-        inside = [c for c in self.cpu if t_a <= c[0] <= t_b]
-        if len(inside) < 2 or inside[-1][0] <= inside[0][0]:
-            return float("nan")
-        return (inside[-1][1] - inside[0][1]) / 1e9 / (inside[-1][0] - inside[0][0]) * 100
+        return cpu_pct(self.cpu, t_a, t_b)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -59,3 +60,11 @@ def test_stop_group_ends_the_whole_group_even_one_that_ignores_sigterm() -> None
             os.killpg(proc.pid, 9)
             proc.wait()
     procfs.stop_group(proc)  # already gone: nothing to do, no error
+
+
+def test_cpu_pct_is_the_window_s_first_to_last_sample() -> None:
+    samples = [(0.0, 0), (1.0, 250_000_000), (2.0, 750_000_000), (3.0, 2_000_000_000)]
+    assert procfs.cpu_pct(samples, 0.0, 2.0) == pytest.approx(37.5)  # 0.75 s of CPU in 2 s
+    assert procfs.cpu_pct(samples, 0.5, 3.0) == pytest.approx(87.5)  # from the sample at 1 s
+    assert math.isnan(procfs.cpu_pct(samples, 2.5, 3.0))  # one sample inside
+    assert math.isnan(procfs.cpu_pct([], 0.0, 1.0))
