@@ -73,7 +73,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from procfs import cpu_model  # benchmarks/ is on sys.path: this file runs as a script
+from procfs import cpu_model, stop_group  # benchmarks/ is on sys.path: this file runs as a script
 
 from sonoflow.launcher import runtime_file
 from sonoflow.messages import decode, encode, image_from_array, stamp_ns_of
@@ -520,17 +520,6 @@ def _spawn(argv: list[str], log: Path, env: dict[str, str] | None = None) -> sub
         )
 
 
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        with suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
 def _wait_line(log: Path, proc: subprocess.Popen[bytes], text: str, timeout_s: float = START_TIMEOUT_S) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -617,7 +606,7 @@ def start_path(path: str, logdir: Path) -> Iterator[Started]:
                 print(f"{path}: {proc.args!r} did not end by itself", file=sys.stderr)
     finally:
         for proc in reversed(procs):
-            _stop(proc)
+            stop_group(proc)
 
 
 # ------------------------------------------------------------------------------------------------

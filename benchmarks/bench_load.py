@@ -32,25 +32,20 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import queue
 import signal
 import struct
 import subprocess
 import sys
 import tempfile
-import threading
 import time
-from contextlib import suppress
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import zenoh
-from mcap.writer import CompressionType, Writer
-from procfs import cpu_model
+from procfs import cpu_model, stop_group
+from raw_zenoh import START_TIMEOUT_S, role_router, role_writer, spawn, stats_line, wait_matched, wait_text
 
 from sonoflow.faults import load
-from sonoflow.mcapio import DEFAULT_CHUNK_SIZE
 from sonoflow.messages import Point as PointMsg
 from sonoflow.messages import (
     Pose,
@@ -62,15 +57,12 @@ from sonoflow.messages import (
     encode,
     header,
     image_from_array,
-    msgdef,
 )
 from sonoflow.transport import (
     FLAG_END_OF_STREAM,
-    GapCounter,
     encoding_for,
     free_loopback_endpoint,
     open_client,
-    open_router,
     pack_attachment,
     raw_attachment,
     unpack_attachment,
@@ -85,22 +77,10 @@ STREAMS = {  # role -> key -> (msgtype, period ns)
 }
 KEYS = {k: t for streams in STREAMS.values() for k, (t, _) in streams.items()}
 _STAMP = struct.Struct("<iI")
-START_TIMEOUT_S = 60.0
 
 
 # ------------------------------------------------------------------------------------------------
 # Raw roles (this file with a hidden --role).
-
-
-def role_router(endpoint: str) -> int:
-    session = open_router(endpoint)
-    print("ready", flush=True)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    while not done.wait(0.5):
-        pass
-    session.close()
-    return 0
 
 
 def _templates(role: str) -> dict[str, list[bytearray]]:
@@ -125,12 +105,9 @@ def role_source(endpoint: str, role: str, seconds: float) -> int:
     drop = zenoh.CongestionControl.DROP
     pubs = {key: session.declare_publisher(key, encoding=encoding_for(t), congestion_control=drop)
             for key, (t, _) in streams.items()}
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while not all(getattr(p.matching_status, "matching", p.matching_status) for p in pubs.values()):
-        if time.monotonic() > deadline:
-            print("no subscriber matched", flush=True)
-            return 1
-        time.sleep(0.01)
+    if not wait_matched(pubs.values()):
+        print("no subscriber matched", flush=True)
+        return 1
     time.sleep(0.5)  # every subscriber (probe, recorder, consumer) declared: matching says one is
     now_ns = time.time_ns()
     next_index = {key: -(-now_ns // period) for key, (_, period) in streams.items()}
@@ -162,6 +139,12 @@ def role_source(endpoint: str, role: str, seconds: float) -> int:
     return 0
 
 
+def _stamp_ns(key: str, payload: bytes, sequence: int) -> int:
+    """The header stamp patched into a payload: the record's publish time, as the recorder's."""
+    stamp_sec, stamp_nsec = _STAMP.unpack_from(payload, 4)
+    return int(stamp_sec) * 1_000_000_000 + int(stamp_nsec)
+
+
 def role_consumer(endpoint: str, work_ms: float) -> int:
     """The slow classifier's raw twin: the latest frame from a RingChannel(1), ``work_ms`` each."""
     session = open_client(endpoint)
@@ -184,94 +167,8 @@ def role_consumer(endpoint: str, work_ms: float) -> int:
     return 0
 
 
-def role_recorder(endpoint: str, out: str) -> int:
-    """Subscriber -> unbounded queue -> writer thread -> plain mcap Writer, gaps counted per key."""
-    session = open_client(endpoint)
-    samples: queue.SimpleQueue[tuple[str, bytes, bytes | None, int] | None] = queue.SimpleQueue()
-    gaps = GapCounter()
-    written = dict.fromkeys(KEYS, 0)
-    ended: set[str] = set()
-    all_ended = threading.Event()
-    stream = open(out, "wb")  # noqa: SIM115 - closed below
-    writer = Writer(stream, chunk_size=DEFAULT_CHUNK_SIZE, compression=CompressionType.ZSTD)
-    writer.start(profile="ros2", library="bench_load raw recorder")
-    channels = {}
-    for key, msgtype in KEYS.items():
-        schema = writer.register_schema(name=msgtype, encoding="ros2msg", data=msgdef(msgtype).encode())
-        channels[key] = writer.register_channel(topic=key, message_encoding="cdr", schema_id=schema)
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        samples.put((str(sample.key_expr), sample.payload.to_bytes(), raw_attachment(sample), time.time_ns()))
-
-    def write_loop() -> None:
-        while (item := samples.get()) is not None:
-            key, payload, raw_att, log_ns = item
-            att = unpack_attachment(raw_att)
-            if att is None:
-                continue
-            gaps.observe(key, att)
-            if att.end_of_stream:
-                ended.add(key)
-                if ended >= set(KEYS):
-                    all_ended.set()
-                continue
-            stamp_sec, stamp_nsec = _STAMP.unpack_from(payload, 4)
-            writer.add_message(channels[key], log_time=log_ns, data=payload, sequence=att.sequence,
-                               publish_time=stamp_sec * 1_000_000_000 + stamp_nsec)
-            written[key] += 1
-
-    thread = threading.Thread(target=write_loop, daemon=True)
-    thread.start()
-    sub = session.declare_subscriber(f"{RAW_NS}/**", on_sample)
-    print("ready", flush=True)
-    terminated = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: terminated.set())
-    while not (all_ended.is_set() or terminated.is_set()):
-        all_ended.wait(0.2)
-    sub.undeclare()
-    samples.put(None)
-    thread.join()
-    writer.finish()
-    stream.close()
-    print("stats " + json.dumps({"written": written, "missed": dict(gaps.missed)}), flush=True)
-    session.close()
-    return 0
-
-
 # ------------------------------------------------------------------------------------------------
 # The raw run, measured as load.run_load measures sonoflow.
-
-
-def _spawn(argv: list[str], log: Path) -> subprocess.Popen[bytes]:
-    with open(log, "ab") as out:
-        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-
-
-def _wait_text(log: Path, proc: subprocess.Popen[bytes], text: str) -> None:
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while text not in log.read_text(errors="replace"):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"{proc.args!r} did not print {text!r}:\n{log.read_text(errors='replace')}")
-        time.sleep(0.02)
-
-
-def _stats(log: Path) -> dict[str, Any]:
-    for line in log.read_text(errors="replace").splitlines():
-        if line.startswith("stats "):
-            return dict(json.loads(line[6:]))
-    raise RuntimeError(f"no stats in {log}:\n{log.read_text(errors='replace')}")
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        with suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
 
 
 def run_raw(seconds: float, stall_at_s: float | None, where: Path, work_ms: float = 100.0) -> load.LoadRun:
@@ -289,18 +186,18 @@ def run_raw(seconds: float, stall_at_s: float | None, where: Path, work_ms: floa
     stopped = False
     t_start: float | None = None
     try:
-        procs["router"] = _spawn([*me, "--role", "router", "--endpoint", endpoint], logs["router"])
-        _wait_text(logs["router"], procs["router"], "ready")
+        procs["router"] = spawn([*me, "--role", "router", "--endpoint", endpoint], logs["router"])
+        wait_text(logs["router"], procs["router"], "ready")
         session = open_client(endpoint)
         probe = load.Probe(session, RAW_NS, KEYS)
-        procs["recorder"] = _spawn([*me, "--role", "recorder", "--endpoint", endpoint,
+        procs["recorder"] = spawn([*me, "--role", "recorder", "--endpoint", endpoint,
                                     "--out", str(where / "raw.mcap")], logs["recorder"])
-        procs["consumer"] = _spawn([*me, "--role", "consumer", "--endpoint", endpoint,
+        procs["consumer"] = spawn([*me, "--role", "consumer", "--endpoint", endpoint,
                                     "--work-ms", str(work_ms)], logs["consumer"])
         for name in ("recorder", "consumer"):
-            _wait_text(logs[name], procs[name], "ready")
+            wait_text(logs[name], procs[name], "ready")
         for role in ("rig", "camera"):
-            procs[role] = _spawn([*me, "--role", "source", "--source", role, "--endpoint", endpoint,
+            procs[role] = spawn([*me, "--role", "source", "--source", role, "--endpoint", endpoint,
                                   "--seconds", str(seconds)], logs[role])
         tracks = {name: load.ProcessTrack(name, p.pid) for name, p in procs.items()}
         while any(procs[n].poll() is None for n in ("rig", "camera", "consumer", "recorder")):
@@ -329,11 +226,11 @@ def run_raw(seconds: float, stall_at_s: float | None, where: Path, work_ms: floa
         if session is not None:
             session.close()
         for proc in reversed(list(procs.values())):
-            _stop(proc)
+            stop_group(proc)
     assert probe is not None
-    published = {**_stats(logs["rig"])["published"], **_stats(logs["camera"])["published"]}
-    recorded = _stats(logs["recorder"])
-    consumer = _stats(logs["consumer"])
+    published = {**stats_line(logs["rig"])["published"], **stats_line(logs["camera"])["published"]}
+    recorded = stats_line(logs["recorder"])
+    consumer = stats_line(logs["consumer"])
     t_a = t_start or 0.0
     t_b = t_a + (stall_at_s if stall_at_s is not None else seconds)
     keys = []
@@ -459,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.role == "consumer":
         return role_consumer(args.endpoint, args.work_ms)
     if args.role == "recorder":
-        return role_recorder(args.endpoint, args.out)
+        return role_writer(args.endpoint, args.out, RAW_NS, KEYS, "bench_load raw recorder", _stamp_ns)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     stall_at = None if args.no_stall else load.stall_at_s(args.seconds)
     results = []

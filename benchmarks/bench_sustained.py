@@ -47,7 +47,6 @@ import argparse
 import itertools
 import json
 import os
-import queue
 import signal
 import subprocess
 import sys
@@ -62,13 +61,13 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from mcap.writer import CompressionType, Writer
-from procfs import cmdline, cpu_ns
+from procfs import cmdline, cpu_ns, cpu_pct, stop_group
+from raw_zenoh import START_TIMEOUT_S, role_router, role_writer, spawn, stats_line, wait_matched, wait_text
 
 from sonoflow.flow import load_flow
 from sonoflow.launcher import runtime_file
-from sonoflow.mcapio import DEFAULT_CHUNK_SIZE, MISSED_METADATA, read_recording
-from sonoflow.messages import Sample, array_from_image, encode, header, image_from_array, msgdef
+from sonoflow.mcapio import MISSED_METADATA, read_recording
+from sonoflow.messages import Sample, array_from_image, encode, header, image_from_array
 from sonoflow.protocol import status_key
 from sonoflow.transport import (
     ATTACHMENT,
@@ -76,9 +75,7 @@ from sonoflow.transport import (
     encoding_for,
     free_loopback_endpoint,
     open_client,
-    open_router,
     pack_attachment,
-    unpack_attachment,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,22 +89,10 @@ RAW_STREAMS = {  # key -> (msgtype, period ns)
 }
 RATES_HZ = {"image": 30.0, "signal": 1000.0, "filtered": 1000.0}
 SAMPLE_PERIOD_S = 0.2
-START_TIMEOUT_S = 60.0
 
 
 # ------------------------------------------------------------------------------------------------
 # Raw baseline roles (this file, started with a hidden --role).
-
-
-def role_router(endpoint: str) -> int:
-    session = open_router(endpoint)
-    print("ready", flush=True)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    while not done.wait(0.5):
-        pass
-    session.close()
-    return 0
 
 
 def demo_payloads(count: int = 8) -> list[bytes]:
@@ -121,6 +106,11 @@ def demo_payloads(count: int = 8) -> list[bytes]:
     ]
 
 
+def _scheduled_ns(key: str, payload: bytes, sequence: int) -> int:
+    """A record's publish time: its tick's schedule (sequence 1 is tick 0), from the publisher's start."""
+    return max(0, sequence - 1) * RAW_STREAMS[key][1]
+
+
 def role_publisher(endpoint: str, seconds: float) -> int:
     session = open_client(endpoint)
     frames = demo_payloads()
@@ -129,13 +119,9 @@ def role_publisher(endpoint: str, seconds: float) -> int:
         key: session.declare_publisher(key, encoding=encoding_for(t), congestion_control=zenoh.CongestionControl.DROP)
         for key, (t, _) in RAW_STREAMS.items()
     }
-    deadline = time.monotonic() + START_TIMEOUT_S
-    # zenoh 1.10's stub says bool; at run time it is a MatchingStatus with .matching
-    while not all(getattr(p.matching_status, "matching", p.matching_status) for p in pubs.values()):
-        if time.monotonic() > deadline:
-            print("no subscriber matched", flush=True)
-            return 1
-        time.sleep(0.01)
+    if not wait_matched(pubs.values()):
+        print("no subscriber matched", flush=True)
+        return 1
     print("start", flush=True)
     periods = {key: period for key, (_, period) in RAW_STREAMS.items()}
     next_index = dict.fromkeys(RAW_STREAMS, 0)
@@ -180,65 +166,6 @@ def role_publisher(endpoint: str, seconds: float) -> int:
     return 0
 
 
-def role_writer(endpoint: str, out: str) -> int:
-    """Subscriber -> unbounded queue -> writer thread -> plain mcap Writer; ends on the end markers."""
-    session = open_client(endpoint)
-    samples: queue.SimpleQueue[tuple[str, bytes, bytes | None, int] | None] = queue.SimpleQueue()
-    ended: set[str] = set()
-    all_ended = threading.Event()
-    max_backlog = 0
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        att = sample.attachment.to_bytes() if sample.attachment is not None else None
-        samples.put((str(sample.key_expr), sample.payload.to_bytes(), att, time.time_ns()))
-
-    stream = open(out, "wb")  # noqa: SIM115 - closed after finish below
-    writer = Writer(stream, chunk_size=DEFAULT_CHUNK_SIZE, compression=CompressionType.ZSTD)
-    writer.start(profile="ros2", library="bench_sustained raw baseline")
-    channels: dict[str, int] = {}
-    for key, (msgtype, _) in RAW_STREAMS.items():
-        schema = writer.register_schema(name=msgtype, encoding="ros2msg", data=msgdef(msgtype).encode())
-        channels[key] = writer.register_channel(topic=key, message_encoding="cdr", schema_id=schema)
-    written = dict.fromkeys(RAW_STREAMS, 0)
-
-    def write_loop() -> None:
-        nonlocal max_backlog
-        while True:
-            item = samples.get()
-            if item is None:
-                return
-            max_backlog = max(max_backlog, samples.qsize())
-            key, payload, raw_att, log_ns = item
-            att = unpack_attachment(raw_att)
-            if att is not None and att.end_of_stream:
-                ended.add(key)
-                if ended >= set(RAW_STREAMS):
-                    all_ended.set()
-                continue
-            period = RAW_STREAMS[key][1]
-            seq = att.sequence if att else 0
-            writer.add_message(channels[key], log_time=log_ns, data=payload,
-                               publish_time=max(0, seq - 1) * period, sequence=seq)
-            written[key] += 1
-
-    thread = threading.Thread(target=write_loop, daemon=True)
-    thread.start()
-    sub = session.declare_subscriber(f"{RAW_NS}/**", on_sample)
-    print("ready", flush=True)
-    terminated = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: terminated.set())
-    while not (all_ended.is_set() or terminated.is_set()):
-        all_ended.wait(0.2)
-    sub.undeclare()
-    samples.put(None)
-    thread.join()
-    writer.finish()
-    stream.close()
-    print("stats " + json.dumps({"written": written, "max_backlog": max_backlog}), flush=True)
-    session.close()
-    return 0
-
-
 # ------------------------------------------------------------------------------------------------
 # Driver helpers.
 
@@ -257,49 +184,11 @@ class CpuTrack:
             self.samples.append((now, value))
 
     def window_pct(self, t_a: float, t_b: float) -> float:
-        inside = [s for s in self.samples if t_a <= s[0] <= t_b]
-        if len(inside) < 2 or inside[-1][0] <= inside[0][0]:
-            return float("nan")
-        (ta, ca), (tb, cb) = inside[0], inside[-1]
-        return (cb - ca) / 1e9 / (tb - ta) * 100
+        return cpu_pct(self.samples, t_a, t_b)
 
     @property
     def total_s(self) -> float:
         return self.samples[-1][1] / 1e9 if self.samples else float("nan")
-
-
-def _spawn(argv: list[str], log: Path) -> subprocess.Popen[bytes]:
-    with open(log, "ab") as out:
-        return subprocess.Popen(
-            argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT,
-            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        with suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
-def _wait_text(log: Path, proc: subprocess.Popen[bytes], text: str) -> None:
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while text not in log.read_text(errors="replace"):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"{proc.args!r} did not print {text!r}:\n{log.read_text(errors='replace')}")
-        time.sleep(0.02)
-
-
-def _stats_line(log: Path) -> dict[str, Any]:
-    for line in log.read_text(errors="replace").splitlines():
-        if line.startswith("stats "):
-            return dict(json.loads(line[6:]))
-    raise RuntimeError(f"no stats in {log}:\n{log.read_text(errors='replace')}")
 
 
 @dataclass
@@ -388,8 +277,8 @@ def run_sonoflow(seconds: float, out: Path, logdir: Path) -> RunResult:
     flow = load_flow(FLOW, overrides=[f"source.duration_s={seconds}"])
     ns = flow.namespace
     log = logdir / "sonoflow-run.log"
-    launcher = _spawn([sys.executable, "-m", "sonoflow.cli", "run", str(FLOW), "--set",
-                       f"source.duration_s={seconds}", "--record", str(out)], log)
+    launcher = spawn([sys.executable, "-m", "sonoflow.cli", "run", str(FLOW), "--set",
+                      f"source.duration_s={seconds}", "--record", str(out)], log, cwd=ROOT)
     tracks: dict[int, CpuTrack] = {launcher.pid: CpuTrack("launcher + router", launcher.pid)}
     statuses: dict[str, dict[str, Any]] = {}
     max_queue = 0
@@ -443,7 +332,7 @@ def run_sonoflow(seconds: float, out: Path, logdir: Path) -> RunResult:
     finally:
         if session is not None:
             session.close()
-        _stop(launcher)
+        stop_group(launcher)
     published: dict[str, int] = {}
     for op in flow.operators.values():
         by_port = statuses.get(op.id, {}).get("out_by_port", {})
@@ -479,12 +368,13 @@ def run_raw(seconds: float, out: Path, logdir: Path) -> RunResult:
     t_start: float | None = None
     t_end: float | None = None
     try:
-        procs["router"] = _spawn([*me, "--role", "router", "--endpoint", endpoint], logs["router"])
-        _wait_text(logs["router"], procs["router"], "ready")
-        procs["writer"] = _spawn([*me, "--role", "writer", "--endpoint", endpoint, "--out", str(out)], logs["writer"])
-        _wait_text(logs["writer"], procs["writer"], "ready")
-        procs["publisher"] = _spawn(
-            [*me, "--role", "publisher", "--endpoint", endpoint, "--seconds", str(seconds)], logs["publisher"]
+        procs["router"] = spawn([*me, "--role", "router", "--endpoint", endpoint], logs["router"], cwd=ROOT)
+        wait_text(logs["router"], procs["router"], "ready")
+        procs["writer"] = spawn([*me, "--role", "writer", "--endpoint", endpoint, "--out", str(out)], logs["writer"],
+                                cwd=ROOT)
+        wait_text(logs["writer"], procs["writer"], "ready")
+        procs["publisher"] = spawn(
+            [*me, "--role", "publisher", "--endpoint", endpoint, "--seconds", str(seconds)], logs["publisher"], cwd=ROOT
         )
         tracks = [CpuTrack(name, procs[name].pid) for name in ("router", "publisher", "writer")]
         while procs["writer"].poll() is None or procs["publisher"].poll() is None:
@@ -499,9 +389,9 @@ def run_raw(seconds: float, out: Path, logdir: Path) -> RunResult:
             time.sleep(SAMPLE_PERIOD_S)
     finally:
         for proc in reversed(list(procs.values())):
-            _stop(proc)
-    pub = _stats_line(logs["publisher"])
-    wrote = _stats_line(logs["writer"])
+            stop_group(proc)
+    pub = stats_line(logs["publisher"])
+    wrote = stats_line(logs["writer"])
     published = {k: int(v) for k, v in pub["published"].items()}
     expected = {key: int(np.ceil(seconds * 1e9 / period)) for key, (_, period) in RAW_STREAMS.items()}
     keys, messages, payload, span = analyse_recording(out, published, expected)
@@ -655,7 +545,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.role == "publisher":
         return role_publisher(args.endpoint, args.seconds)
     if args.role == "writer":
-        return role_writer(args.endpoint, args.out)
+        return role_writer(args.endpoint, args.out, RAW_NS, {k: t for k, (t, _) in RAW_STREAMS.items()},
+                           "bench_sustained raw baseline", _scheduled_ns)
 
     assert ATTACHMENT.size == 16
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the finally blocks: stop the children
