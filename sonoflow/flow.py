@@ -78,6 +78,12 @@ class RestartPolicy:
     policy: Literal["never", "on-failure", "always"]
     max_restarts: int
     backoff_s: float
+    max_backoff_s: float = 30.0
+
+    def delay_s(self, restarts: int) -> float:
+        """Wait before restart number ``restarts + 1``: doubling from ``backoff_s``, capped, so a
+        policy of many restarts does not end up waiting days (20 doublings of 0.5 s: 6 days)."""
+        return min(self.backoff_s * 2.0 ** min(restarts, 64), self.max_backoff_s)
 
 
 @dataclass(frozen=True)
@@ -307,6 +313,7 @@ class _RestartModel(BaseModel):
     policy: Literal["never", "on-failure", "always"] = "never"
     max: StrictInt = Field(3, ge=0)
     backoff_s: StrictFloat = Field(0.5, ge=0)
+    max_backoff_s: StrictFloat = Field(30.0, ge=0)
 
 
 class _InputModel(BaseModel):
@@ -1057,7 +1064,8 @@ def _assemble(d: _Draft, record: RecordSpec | None, *, path: Path | None, text: 
             inputs=d.input_specs[model.id],
             outputs={p: OutputSpec(p, d.output_keys[model.id][p], outs[p]) for p in outs},
             restart=RestartPolicy(policy=model.restart.policy, max_restarts=model.restart.max,
-                                  backoff_s=float(model.restart.backoff_s)),
+                                  backoff_s=float(model.restart.backoff_s),
+                                  max_backoff_s=float(model.restart.max_backoff_s)),
             start_timeout_s=float(model.start_timeout_s),
             line=line,
             health_timeout_s=None if model.health_timeout_s is None else float(model.health_timeout_s),
@@ -1202,7 +1210,8 @@ def _unloaded_spec(model: _OperatorModel, inputs: dict[str, InputSpec], *, line:
         id=model.id, use=model.use, cls=Operator, config=NoConfig(), raw_config=dict(model.config),
         inputs=inputs, outputs={},
         restart=RestartPolicy(policy=model.restart.policy, max_restarts=model.restart.max,
-                              backoff_s=float(model.restart.backoff_s)),
+                              backoff_s=float(model.restart.backoff_s),
+                              max_backoff_s=float(model.restart.max_backoff_s)),
         start_timeout_s=float(model.start_timeout_s), line=line,
         health_timeout_s=None if model.health_timeout_s is None else float(model.health_timeout_s),
     )

@@ -426,7 +426,7 @@ class Launcher:
             if c.exit_code == 0:
                 c.state = c.outcome = "done"
                 if policy and policy.policy == "always" and not stopping and c.restarts < policy.max_restarts:
-                    c.restart_at = now + policy.backoff_s * (2 ** c.restarts)
+                    c.restart_at = now + policy.delay_s(c.restarts)
                 continue
             c.state = "failed"
             c.outcome = f"failed (exit code {c.exit_code})"
@@ -436,7 +436,7 @@ class Launcher:
                 and c.restarts < policy.max_restarts
                 and not stopping
             ):
-                c.restart_at = now + policy.backoff_s * (2 ** c.restarts)
+                c.restart_at = now + policy.delay_s(c.restarts)
                 self.console.line(f"[{c.id}] {c.outcome}; restart in {c.restart_at - now:.1f} s")
             else:
                 if not stopping:

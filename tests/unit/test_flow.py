@@ -89,6 +89,8 @@ def test_demo_flow_records() -> None:
     assert filt.restart.policy == "on-failure" and filt.restart.max_restarts == 3
     assert filt.start_timeout_s == 10.0 and source.start_timeout_s == 30.0
     assert source.restart == dataclasses.replace(filt.restart, policy="never")
+    assert [filt.restart.delay_s(n) for n in (0, 1, 2)] == [filt.restart.backoff_s * 2**n for n in (0, 1, 2)]
+    assert filt.restart.delay_s(19) == filt.restart.max_backoff_s == 30.0  # not 0.5 * 2**19 s (3 days)
     signal = filt.inputs["signal"]
     assert (signal.kind, signal.operator, signal.output, signal.key) == (
         "operator",
