@@ -32,6 +32,10 @@ from sonoflow.security import LAUNCHER_ID, SecureLab
 from sonoflow.transport import free_loopback_endpoint, open_client, open_router
 from sonoflow.zygote import ForkedProcess, Zygote
 
+BEHIND_WARN_MS = 1000.0
+"""Ticks this late in a wall flow are reported (board, end-of-run warning); a loaded machine's
+scheduling alone makes a few hundred ms."""
+
 
 def runtime_file(namespace: str) -> Path:
     """Where a running flow leaves its router endpoint for ``sonoflow echo``/``hz``."""
@@ -339,9 +343,9 @@ class Launcher:
         self._stop_recorder(session)
         self._stop_view()
         self._show_status(force=True)
-        summary = self.drop_summary()
-        if summary:
-            self.console.line(summary)
+        for summary in (self.drop_summary(), self.behind_summary()):
+            if summary:
+                self.console.line(summary)
         ok = all(c.outcome == "done" for c in self.children.values())
         return 0 if ok and not self.failed else 1
 
@@ -548,6 +552,8 @@ class Launcher:
                 extra.append(f"restarts {c.restarts}")
             if st.waiting_for and c.running:
                 extra.append(f"waits for {st.waiting_for}")
+            if st.behind_ms >= BEHIND_WARN_MS:
+                extra.append(f"behind the wall clock {st.behind_ms / 1e3:.1f} s")
             rate_in, rate_out = rates.get(c.id, (0.0, 0.0))
             lines.append(
                 f"  {c.id:<14} {state:<24} in {st.received:>8} ({rate_in:7.1f}/s)"
@@ -566,6 +572,18 @@ class Launcher:
         parts += [f"{op} missed {n} in transport" for op, n in sorted(missed.items())]
         return ("warning: this run lost messages (a real-time system under load; the recording's "
                 "sonoflow.dropped metadata has them): " + "; ".join(parts))
+
+    def behind_summary(self) -> str | None:
+        """One warning for the end of a wall-time run whose operators' ticks fell behind real time:
+        their safety timers (the robot's stale hold, its retract) then run late by as much."""
+        with self.board.lock:
+            behind = {op: st.behind_ms for op, st in self.board.latest.items() if st.behind_ms >= BEHIND_WARN_MS}
+        if not behind:
+            return None
+        parts = [f"{op} up to {ms / 1e3:.1f} s" for op, ms in sorted(behind.items())]
+        return ("warning: timer ticks ran behind the wall clock (this machine is too slow for them in real "
+                "time; what they do on a tick, a robot's stale hold and retract included, came that much late): "
+                + "; ".join(parts))
 
     def _show_status(self, *, force: bool = False) -> None:
         self.console.status(self.status_lines(), force=force)

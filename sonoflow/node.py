@@ -193,6 +193,7 @@ class Node:
         self.out_by_port = dict.fromkeys(spec.outputs, 0)
         self.state = "setup"
         self.waiting_for = ""
+        self.behind_ms = 0.0  # wall time: the most this operator's ticks have run behind the wall clock
         self.consumed: dict[str, _Consumed] = {}
         self._stop_event = threading.Event()
         self._ended_at_start = [p for p, i in spec.inputs.items() if i.key is not None and i.key in set(ended_keys)]
@@ -259,7 +260,7 @@ class Node:
             in_by_port=self.in_by_port, out_by_port=self.out_by_port,
             missed=self._transport_missed(),
             dropped_by_key={q.key: q.dropped for q in self.inbox.ports.values() if q.dropped},
-            undecodable=self.undecodable, waiting_for=self.waiting_for, error=error,
+            undecodable=self.undecodable, waiting_for=self.waiting_for, error=error, behind_ms=round(self.behind_ms, 1),
             shm=self.shm.stats.as_dict(), fields=self.host.status_fields(),
         )
         self._status_pub.put(status.encode())
@@ -474,6 +475,9 @@ class Node:
             if stop_event.is_set() or self.inbox.stop_requested or self._source_ended():
                 self.host.ctx.finish()
                 break
+            if self.timers.periods_ns:
+                oldest_ns = min(self.timers.next_stamp_ns(p) for p in self.timers.periods_ns)
+                self.behind_ms = max(self.behind_ms, (time.time_ns() - oldest_ns) / 1e6)
             for port, msg in self.timers.due():
                 self.in_by_port[port] += 1
                 self._publish(self.host.push(port, msg))

@@ -110,6 +110,10 @@ class Status:
     """The process's shared-memory pool counts (sonoflow.shm.ShmStats): shared, exhausted, unavailable."""
     fields: dict[str, Any] = field(default_factory=dict)
     """The operator's own fields (Operator.status_fields), e.g. the robot's refusals per reason."""
+    behind_ms: float = 0.0
+    """Wall time: the most its timer ticks ran behind the wall clock. A simulated robot slower than
+    real time falls ever further behind; its stale and retract checks count in its own ticks, so
+    a frozen commander then shows late or not at all (sonoflow/faults/operator_stop.py)."""
 
     @property
     def dropped(self) -> int:

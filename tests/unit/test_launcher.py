@@ -54,3 +54,19 @@ def test_an_operator_whose_launcher_died_ends_even_without_the_parent_death_sign
     if not _gone(pid):
         os.kill(pid, signal.SIGKILL)
         raise AssertionError(f"process {pid} outlived its parent by 20 s")
+
+
+def test_ticks_behind_the_wall_clock_are_reported_on_the_board_and_at_the_end() -> None:
+    """A simulated robot slower than real time in a wall flow: its safety timers run late by as much,
+    which nothing said before (the fault suite's SIGSTOPs were hidden 20-116 s behind)."""
+    from sonoflow.launcher import BEHIND_WARN_MS
+    from sonoflow.protocol import Status
+
+    flow = load_flow(REPO / "flows" / "demo.yaml")
+    launcher = Launcher(flow, flow_path=str(REPO / "flows" / "demo.yaml"), console=Console(io.StringIO()))
+    assert launcher.behind_summary() is None
+    wire = Status(id="robot", state="running", behind_ms=20_300.0).encode()
+    launcher.board.latest["robot"] = Status.decode(wire)  # type: ignore[assignment]
+    launcher.board.latest["source"] = Status(id="source", state="running", behind_ms=BEHIND_WARN_MS / 2)
+    summary = launcher.behind_summary()
+    assert summary is not None and "robot up to 20.3 s" in summary and "source" not in summary
