@@ -170,7 +170,7 @@ def ch8_phantoms() -> U8:
         row = []
         for name in CH8_PHANTOMS:
             pose = np.diag([-1.0, 1.0, -1.0, 1.0])
-            pose[1, 3] = -0.012 if name == "two_plates" else 0.0  # over the shallower plate
+            pose[1, 3] = CH8_PHANTOMS[name][0].centre_m[1]  # over the first primitive (the shallower plate)
             frame = render_frame(ch8_phantom(name, medium), pose, probe, force_n=2.0,
                                  noise_rng=np.random.default_rng(0))
             short = {"two_plates": "plates", "parallel_beams": "parallel", "non_parallel_beams": "non-par."}
