@@ -29,7 +29,7 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from sonoflow.mcapio import RecordingWriter
+from sonoflow.mcapio import DEFAULT_CHUNK_SIZE, DEFAULT_MAX_CHUNK_AGE_NS, RecordingWriter
 
 IMAGE_KEY, POSE_KEY = "rig/probe/image", "rig/robot/pose"
 IMAGE_TYPE, POSE_TYPE = "sensor_msgs/msg/Image", "geometry_msgs/msg/Pose"
@@ -132,7 +132,8 @@ def main() -> None:
         (f"{IMAGE_HZ} Hz images + {POSE_HZ} Hz poses", make_events(args.seconds)),
         (f"{POSE_HZ} Hz poses only", make_events(args.seconds, images=False)),
     )
-    writers = (("sonoflow RecordingWriter (256 KiB / 100 ms)", ours), ("mcap Writer (1 MiB chunks)", plain))
+    ours_name = f"sonoflow RecordingWriter ({DEFAULT_CHUNK_SIZE // 1024} KiB / {DEFAULT_MAX_CHUNK_AGE_NS // 10**6} ms)"
+    writers = ((ours_name, ours), ("mcap Writer (1 MiB chunks)", plain))
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_mcap_") as tmp:
         path = Path(tmp) / "out.mcap"

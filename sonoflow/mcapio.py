@@ -67,7 +67,11 @@ MAX_CHUNK_UNCOMPRESSED_BYTES = 1 << 30
 """Largest declared uncompressed chunk the reader will inflate."""
 
 DEFAULT_CHUNK_SIZE = 256 * 1024
-DEFAULT_MAX_CHUNK_AGE_NS = 100_000_000
+DEFAULT_MAX_CHUNK_AGE_NS = 50_000_000
+"""A chunk is finished once its first message is this old: what a SIGKILL loses is the open chunk
+plus what the writer had not reached yet. At 100 ms the fault suite's 20 recorder kills lost up to
+176 ms (median 92) on a loaded machine, over the 100 ms a recording promises to keep; half the
+age leaves the scheduling delay room (sonoflow/faults/recorder_kill.py)."""
 _DECOMPRESS_STEP_BYTES = 16 << 20  # output bound per decompression call
 _CRC_STEP_BYTES = 1 << 20
 

@@ -1,6 +1,6 @@
 """SIGKILL the recorder mid-run, once per run: how much does ``sonoflow recover`` get back?
 
-The recorder finishes a chunk by size or by age (100 ms of receive time), so a killed recorder
+The recorder finishes a chunk by size or by age (50 ms of receive time), so a killed recorder
 should lose at most the open chunk. A session of our own subscribes to the source's key beside the
 recorder; at the kill (after a seeded random number of messages) the newest stamp it has seen is
 what the recording could at best hold. ``sonoflow recover`` (the real command) rewrites the cut

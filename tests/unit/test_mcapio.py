@@ -20,6 +20,7 @@ from mcap.writer import CompressionType, Writer
 
 from sonoflow.errors import RecordingError
 from sonoflow.mcapio import (
+    DEFAULT_MAX_CHUNK_AGE_NS,
     MAX_CHUNK_UNCOMPRESSED_BYTES,
     MISSED_METADATA,
     RecordedMessage,
@@ -245,9 +246,9 @@ def test_chunks_finish_by_age_and_reach_the_os(tmp_path: Path) -> None:
         summary = make_reader(stream).get_summary()
     assert summary is not None
     spans = [ci.message_end_time - ci.message_start_time for ci in summary.chunk_indexes]
-    assert len(spans) == 10  # 11 messages (100 ms) per chunk
-    assert max(spans) <= 100_000_000
-    assert writer.chunks_written == 10
+    per_chunk = DEFAULT_MAX_CHUNK_AGE_NS // 10_000_000 + 1  # messages 10 ms apart, the first and last included
+    assert len(spans) == writer.chunks_written == -(-100 // per_chunk)
+    assert max(spans) <= DEFAULT_MAX_CHUNK_AGE_NS
 
 
 def test_chunks_finish_by_size(tmp_path: Path) -> None:
@@ -267,8 +268,8 @@ def test_poll_finishes_an_old_chunk_in_quiet_periods(tmp_path: Path) -> None:
     with RecordingWriter(tmp_path / "p.mcap") as writer:
         writer.add_channel("k", "std_msgs/msg/String", "string data\n")
         writer.write("k", b"x", log_time_ns=T0_NS, publish_time_ns=0, sequence=0)
-        assert not writer.poll(T0_NS + 50_000_000)
-        assert writer.poll(T0_NS + 100_000_000)
+        assert not writer.poll(T0_NS + DEFAULT_MAX_CHUNK_AGE_NS - 1)
+        assert writer.poll(T0_NS + DEFAULT_MAX_CHUNK_AGE_NS)
         assert not writer.poll(T0_NS + 900_000_000)  # nothing open
         assert read_recording(tmp_path / "p.mcap").message_count == 1
 
