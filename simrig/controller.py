@@ -21,6 +21,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.linalg import _umath_linalg
+from numpy.linalg._linalg import _raise_linalgerror_singular  # type: ignore[attr-defined]
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
@@ -463,8 +465,12 @@ class HybridForceImpedanceController:
         wrench[0] += brake[0]  # along the axis: inside the force law, or below when impedance
         wrench[1] += brake[1]
         jac, mass = state.jacobian, state.mass_matrix
-        h_inv_jt = np.linalg.solve(mass, jac.T)  # H^-1 J^T, shared by the inertia and the projector
-        inertia = np.linalg.inv(jac @ h_inv_jt)  # task_inertia
+        # H^-1 J^T, shared by the inertia and the projector, and task_inertia: np.linalg.solve and
+        # inv's own LAPACK gufuncs under their error state, without their per-call checks (~25 us)
+        with np.errstate(call=_raise_linalgerror_singular, invalid="call", over="ignore", divide="ignore",
+                         under="ignore"):
+            h_inv_jt = _umath_linalg.solve(mass, jac.T, signature="dd->d")
+            inertia = _umath_linalg.inv(jac @ h_inv_jt, signature="d->d")
         if reference.acceleration_world_mps2 is not None:
             inertial_world = (inertia[:, :3] @ reference.acceleration_world_mps2).tolist()
             inertial = (*_to_probe(rows, inertial_world[:3]), *_to_probe(rows, inertial_world[3:]))

@@ -30,6 +30,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from simrig import contact_kernels
 from simrig.controller import Pose
 from simrig.tissue_models import TissueState
 
@@ -428,25 +429,43 @@ def _realistic_contact(
     x, y, z = points.T
     d = config.gradient_step_m
     lift_m, lift_rate_mps = state.surface_lift()
-    skin, thick = _skin_and_thickness(surface, x + d * _GRADIENT_OFFSETS_X, y + d * _GRADIENT_OFFSETS_Y)
-    penetration = skin[0] + lift_m - z
-    contact = penetration > 0.0
-    if not contact.any():
-        state.release()  # the tissue memory stays: cells account for their unloading when next touched
-        return NO_CONTACT
-    thick = np.maximum(thick, config.min_thickness_m)
-    h = thick[0]
-    strain = penetration / h
     modulus, gamma = config.youngs_modulus_pa, config.stiffening
-    s = np.maximum(strain, 0.0)
-    gamma_s = gamma * s
-    growth = np.expm1(gamma_s)
-    pressure = modulus * growth / gamma
-    energy_per_strain = modulus * (growth - gamma_s) / (gamma * gamma)
-    skin_grad = (skin[1::2] - skin[2::2]) / (2 * d)
-    thick_grad = (thick[1::2] - thick[2::2]) / (2 * d)
-    thickness_term = energy_per_strain - s * pressure
-    stiffness_pa = modulus * (growth + 1.0)  # d(pressure)/d(strain)
+    kernels = None
+    if isinstance(surface, GriddedTissue) and contact_kernels.enabled():
+        # the same arithmetic fused into three compiled calls (same bytes; expm1 and the sums stay numpy's)
+        kernels = contact_kernels.impl()
+        cells = surface._cells
+        nx, ny = surface.skin_grid_m.shape
+        skin, thick, penetration, s, gamma_s, any_contact = kernels.grid_strain(
+            points, d, lift_m, cells.corners, cells.cells_y, surface.x0_m, surface.y0_m, surface.step_x_m,
+            surface.step_y_m, nx, ny, config.min_thickness_m, gamma)
+        if not any_contact:
+            state.release()
+            return NO_CONTACT
+        contact = penetration > 0.0
+        h = thick[0]
+        growth = np.expm1(gamma_s)
+        pressure, energy_per_strain, thickness_term, stiffness_pa, skin_grad, thick_grad = kernels.layer_terms(
+            skin, thick, s, gamma_s, growth, modulus, gamma, d)
+    else:
+        skin, thick = _skin_and_thickness(surface, x + d * _GRADIENT_OFFSETS_X, y + d * _GRADIENT_OFFSETS_Y)
+        penetration = skin[0] + lift_m - z
+        contact = penetration > 0.0
+        if not contact.any():
+            state.release()  # the tissue memory stays: cells account for their unloading when next touched
+            return NO_CONTACT
+        thick = np.maximum(thick, config.min_thickness_m)
+        h = thick[0]
+        strain = penetration / h
+        s = np.maximum(strain, 0.0)
+        gamma_s = gamma * s
+        growth = np.expm1(gamma_s)
+        pressure = modulus * growth / gamma
+        energy_per_strain = modulus * (growth - gamma_s) / (gamma * gamma)
+        skin_grad = (skin[1::2] - skin[2::2]) / (2 * d)
+        thick_grad = (thick[1::2] - thick[2::2]) / (2 * d)
+        thickness_term = energy_per_strain - s * pressure
+        stiffness_pa = modulus * (growth + 1.0)  # d(pressure)/d(strain)
     energy_grad_y = 0.0
     if state.stiffness_enabled:
         m3 = state.modulus_factor(y + d * _Y_ROWS)  # rows: centre, +y, -y (the profile runs along y)
@@ -467,9 +486,13 @@ def _realistic_contact(
     wx, wy, wz = angular_velocity_patient_rad_s.tolist()
     rel = points - patient_from_probe.position_m
     point_vel = rel @ np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]]) + linear_velocity_patient_mps
-    penetration_rate = (skin_grad * point_vel[:, :2].T).sum(axis=0) - point_vel[:, 2] + lift_rate_mps
-    viscous_pa = (config.viscous_time_s * stiffness_pa) * penetration_rate / h
-    normal_each = np.where(contact, np.maximum(area_m2 * (total_pa + viscous_pa), 0.0), 0.0)
+    if kernels is not None:
+        normal_each = kernels.normal_per_sample(skin_grad, point_vel, lift_rate_mps, config.viscous_time_s,
+                                                stiffness_pa, h, total_pa, contact, area_m2)
+    else:
+        penetration_rate = (skin_grad * point_vel[:, :2].T).sum(axis=0) - point_vel[:, 2] + lift_rate_mps
+        viscous_pa = (config.viscous_time_s * stiffness_pa) * penetration_rate / h
+        normal_each = np.where(contact, np.maximum(area_m2 * (total_pa + viscous_pa), 0.0), 0.0)
     normal_n = float(normal_each.sum())
     if normal_n <= 0.0:
         state.release()

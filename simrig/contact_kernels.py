@@ -1,0 +1,36 @@
+"""Compiled (numba) kernels for the skin contact model, which runs every physics step (1 kHz).
+
+Why: on 45 face samples every numpy call costs about a microsecond whatever its size, and the
+realistic contact made some forty of them per step.  The kernels fuse the elementwise part
+(grid lookup, strain, layer law) into two calls with the same bytes (see
+:mod:`simrig._contact_kernels_numba`).  The numpy path stays: it runs where numba is not
+installed, for surfaces other than :class:`~simrig.tissue_contact.GriddedTissue`, and with
+``SIMRIG_CONTACT_KERNELS=numpy`` in the environment (for benchmarks and for checking one
+against the other).  Compiled code is cached on disk (``__pycache__``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from functools import cache
+from types import ModuleType
+
+
+@cache
+def _numba_installed() -> bool:
+    return importlib.util.find_spec("numba") is not None
+
+
+def enabled() -> bool:
+    """Whether the compiled kernels run (numba installed and not switched off by the environment)."""
+    return os.environ.get("SIMRIG_CONTACT_KERNELS", "numba").lower() != "numpy" and _numba_installed()
+
+
+@cache
+def impl() -> ModuleType:
+    """The kernels, imported on first use so that importing the rig does not load numba where
+    no contact is computed."""
+    from simrig import _contact_kernels_numba
+
+    return _contact_kernels_numba
