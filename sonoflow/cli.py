@@ -83,9 +83,17 @@ def _secure_lab(args: argparse.Namespace, flow: Any) -> Any:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from sonoflow.security import make_lab, parse_consoles
+    from sonoflow.security import make_lab, make_password_lab, parse_consoles
 
     flow = _load(args)
+    if args.auth == "password":
+        if args.host:
+            raise SonoflowError("--host names the router in its certificate; a password lab has none")
+        listen = args.listen if args.listen != "tls/0.0.0.0:7447" else "tcp/0.0.0.0:7447"
+        written = make_password_lab(flow, Path(args.out), consoles=parse_consoles(args.console), listen=listen)
+        print(f"wrote {len(written) - 3} passwords, {written[-3].name}, {written[-2].name} and {written[-1].name} "
+              f"to {args.out} (plain TCP: passwords authenticate but do not encrypt; docs/security.md)")
+        return 0
     written = make_lab(flow, Path(args.out), consoles=parse_consoles(args.console), hosts=args.host,
                        listen=args.listen)
     print(f"wrote {len(written) - 3} certificates, the CA, {written[-2].name} and {written[-1].name} to {args.out} "
@@ -337,6 +345,9 @@ def cmd_compose(args: argparse.Namespace) -> int:
         from sonoflow.security import check_router_names, open_lab
 
         lab = open_lab(args.secure, flow, identities=[RECORDER_ID] if flow.record else [])
+        if lab.kind != "cert":
+            raise SonoflowError(f"compose --secure {args.secure}: compose supports certificate labs only "
+                                "(`sonoflow certs FLOW --out DIR --host zenoh`), not password labs")
         check_router_names(lab.dir, [ROUTER_SERVICE])
     text = compose_yaml(flow, args.flow, secure=args.secure)
     if args.out:
@@ -377,7 +388,8 @@ def build_parser(*, package_commands: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
                    help="serve every key live to Foxglove on ws://127.0.0.1:PORT (default 8765)")
     p.add_argument("--secure", metavar="DIR",
-                   help="mutual TLS and default-deny access control with the certificates of `sonoflow certs`")
+                   help="default-deny access control with the lab of `sonoflow certs`: mutual TLS, or "
+                        "user/password for a lab made with --auth password")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("certs", help="make a lab CA, a certificate per process and the access policy of a flow")
@@ -387,7 +399,11 @@ def build_parser(*, package_commands: bool = True) -> argparse.ArgumentParser:
                    help="an operator console that may publish on these inputs, e.g. console=robot.command")
     p.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="a DNS name or address the router is reached at, beside localhost (repeatable)")
-    p.add_argument("--listen", default="tls/0.0.0.0:7447", help="the listener of zenohd.json5 (outside router)")
+    p.add_argument("--listen", default="tls/0.0.0.0:7447",
+                   help="the listener of zenohd.json5 (outside router; tcp/0.0.0.0:7447 with --auth password)")
+    p.add_argument("--auth", choices=["cert", "password"], default="cert",
+                   help="cert: mutual TLS with a lab CA; password: a user/password per process over plain TCP "
+                        "(authenticates, does not encrypt)")
     p.set_defaults(func=cmd_certs)
 
     p = sub.add_parser("check", help="validate a flow without running it")

@@ -161,8 +161,8 @@ class Launcher:
         """Serve the flow's keys to Foxglove on this port (None: no view)."""
         self.view: Child | None = None
         self.secure = secure
-        """Mutual TLS and access control (sonoflow/security.py): each process connects with its own
-        certificate (None: plain TCP on loopback)."""
+        """Mutual TLS (or user/password) and access control (sonoflow/security.py): each process
+        connects with its own certificate or password (None: plain TCP on loopback)."""
         self.seen_tracebacks: set[str] = set()
         self.interrupts = 0
         self.stop_reason = ""
@@ -234,7 +234,7 @@ class Launcher:
     def run(self) -> int:
         self.endpoint = self.connect or free_loopback_endpoint()
         if self.secure is not None:
-            self.endpoint = self.connect or "tls/" + self.endpoint.split("/", 1)[1]
+            self.endpoint = self.connect or f"{self.secure.scheme}/" + self.endpoint.split("/", 1)[1]
             session = (open_client(self.secure.client_endpoint(self.endpoint, LAUNCHER_ID)) if self.connect
                        else self.secure.open_router(self.endpoint))
         else:

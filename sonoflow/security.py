@@ -21,6 +21,14 @@ rule's key expression includes the message's; ``**`` never includes ``@``-chunks
 
 The certificate paths travel inside each client's endpoint string (``tls/host:port#root_ca_...``),
 so the node, recorder and view processes need no option of their own for it.
+
+The simpler option, ``sonoflow certs FLOW --out DIR --auth password``, makes a *password lab*: one
+random password per identity (``NAME.password``, mode 0600), the router's dictionary
+(``passwords.txt``, Zenoh's ``transport/auth/usrpwd/dictionary_file``) and the same policy with
+subjects by ``usernames``. The router then listens on plain TCP: passwords authenticate, they do not
+encrypt. A client's endpoint names its password file (``tcp/host:port#sonoflow_password_file=...``);
+``transport.open_client`` takes that attribute off and puts user and password into the session
+config, so the password itself is never on a command line.
 """
 
 from __future__ import annotations
@@ -50,6 +58,11 @@ CA_KEY_FILE = "ca.key"
 ROUTER_NAME = "router"
 ACL_FILE = "acl.json"
 ZENOHD_FILE = "zenohd.json5"
+DICTIONARY_FILE = "passwords.txt"
+"""A password lab's ``user:password`` lines, read by the router only."""
+PASSWORD_SUFFIX = ".password"
+PASSWORD_ATTR = "sonoflow_password_file"
+"""The endpoint attribute that names a client's password file (ours, taken off before Zenoh sees it)."""
 LEAF_DAYS = 365
 CA_DAYS = 3650
 _PATH_UNSAFE = re.compile(r"[#;=]")
@@ -181,9 +194,11 @@ def check_identity_name(name: str) -> None:
                             "(it names files and a certificate)")
 
 
-def access_control(identities: dict[str, Grants], namespace: str) -> dict[str, Any]:
+def access_control(identities: dict[str, Grants], namespace: str, *,
+                   subject_field: str = "cert_common_names") -> dict[str, Any]:
     """Zenoh's ``access_control`` section: default deny, one subject per identity (its certificate
-    common name), one rule per identity and message kind."""
+    common name, or with ``subject_field="usernames"`` its user name), one rule per identity and
+    message kind."""
     declared = set().union(*(g.subscribe for g in identities.values())) | {status_key(namespace)}
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
@@ -207,7 +222,7 @@ def access_control(identities: dict[str, Grants], namespace: str) -> dict[str, A
             rule(f"{name}/watch", ["declare_liveliness_subscriber"], ["ingress"], g.watch),
             rule(f"{name}/tokens", ["liveliness_token"], ["egress"], g.watch),
         ]
-        subjects.append({"id": name, "cert_common_names": [name]})
+        subjects.append({"id": name, subject_field: [name]})
         policies.append({"id": name, "subjects": [name], "rules": [r for r in own if r is not None]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
@@ -340,6 +355,106 @@ def make_lab(flow: Flow, out: Path, *, consoles: Mapping[str, Sequence[str]] | N
     return written
 
 
+def make_password_lab(flow: Flow, out: Path, *, consoles: Mapping[str, Sequence[str]] | None = None,
+                      listen: str = "tcp/0.0.0.0:7447") -> list[Path]:
+    """A password lab in ``out``: ``NAME.password`` per identity (kept if there is one), the router's
+    ``passwords.txt``, ``acl.json`` by user name and a ``zenohd.json5`` for an outside router."""
+    import secrets
+
+    _check_dir_path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    identities = flow_identities(flow, consoles)
+    written: list[Path] = []
+    lines = []
+    for name in identities:
+        path = out / f"{name}{PASSWORD_SUFFIX}"
+        password = read_password(path) if path.is_file() else secrets.token_urlsafe(24)
+        _write_secret(path, password + "\n")
+        lines.append(f"{name}:{password}")
+        written.append(path)
+    _write_secret(out / DICTIONARY_FILE, "\n".join(lines) + "\n")
+    written.append(out / DICTIONARY_FILE)
+    acl = access_control(identities, flow.namespace, subject_field="usernames")
+    (out / ACL_FILE).write_text(json.dumps(acl, indent=2) + "\n")
+    written.append(out / ACL_FILE)
+    zenohd = {"mode": "router", "listen": {"endpoints": [listen]}, "scouting": {"multicast": {"enabled": False}},
+              "transport": {"link": {"protocols": ["tcp"]},
+                            "auth": {"usrpwd": {"dictionary_file": str((out / DICTIONARY_FILE).resolve())}}},
+              "access_control": acl}
+    (out / ZENOHD_FILE).write_text(json.dumps(zenohd, indent=2) + "\n")
+    written.append(out / ZENOHD_FILE)
+    return written
+
+
+def _write_secret(path: Path, text: str) -> None:
+    """Created 0600 from the start: the secret is never readable by others, not even for a moment."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)  # an existing file keeps its mode through O_CREAT
+
+
+def read_password(path: Path) -> str:
+    """The one line of a ``NAME.password`` file."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SecurityError(f"{path}: cannot read the password file: {exc.strerror} "
+                            "(make the lab with `sonoflow certs FLOW --out DIR --auth password`)") from exc
+    password = text.strip()
+    if not password or "\n" in password or ":" in password:
+        raise SecurityError(f"{path}: expected one line with the password (no ':'), got "
+                            f"{len(text.splitlines())} lines")
+    return password
+
+
+def load_dictionary(path: Path) -> dict[str, str]:
+    """The router's ``user:password`` lines, checked as Zenoh needs them; errors name the line."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SecurityError(f"{path}: cannot read the password dictionary: {exc.strerror}") from exc
+    users: dict[str, str] = {}
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue  # Zenoh skips blank lines too
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise SecurityError(f"{path}:{number}: expected user:password, got {line[:40]!r}")
+        if user != user.strip() or password != password.strip():
+            raise SecurityError(f"{path}:{number}: spaces around the user or password (Zenoh would keep them)")
+        if user in users:  # Zenoh silently keeps one of them
+            raise SecurityError(f"{path}:{number}: user {user!r} appears twice")
+        users[user] = password
+    if not users:
+        raise SecurityError(f"{path}: no user:password lines")
+    return users
+
+
+def split_password_endpoint(endpoint: str) -> tuple[str, Path | None]:
+    """``endpoint`` without our password-file attribute, and that file (None: there is none)."""
+    base, sep, config = endpoint.partition("#")
+    if not sep:
+        return endpoint, None
+    found: Path | None = None
+    kept = []
+    for item in config.split(";"):
+        key, _, value = item.partition("=")
+        if key == PASSWORD_ATTR:
+            found = Path(value)
+        elif item:
+            kept.append(item)
+    return (f"{base}#{';'.join(kept)}" if kept else base), found
+
+
+def password_config(path: Path) -> dict[str, str]:
+    """Zenoh's client ``transport/auth/usrpwd`` settings from a ``NAME.password`` file: user NAME."""
+    name = path.name.removesuffix(PASSWORD_SUFFIX)
+    if not path.name.endswith(PASSWORD_SUFFIX) or not name:
+        raise SecurityError(f"{path}: a password file is named IDENTITY{PASSWORD_SUFFIX}")
+    return {"user": name, "password": read_password(path)}
+
+
 # -- using a lab directory --------------------------------------------------------------------------
 def _check_dir_path(out: Path) -> None:
     if _PATH_UNSAFE.search(str(out.resolve() if not out.is_absolute() else out)):
@@ -366,6 +481,26 @@ def client_endpoint(endpoint: str, out: Path | str, identity: str) -> str:
     base = endpoint.split("#", 1)[0]
     return (f"{base}#root_ca_certificate_file={d / CA_FILE};connect_certificate_file={d / identity}.pem;"
             f"connect_private_key_file={d / identity}.key;enable_mtls=true")
+
+
+def password_endpoint(endpoint: str, out: Path | str, identity: str) -> str:
+    """``endpoint`` (``tcp/host:port``) naming ``identity``'s password file, which the client reads
+    (``transport.open_client``); ``out`` as a string is taken as it is."""
+    d = Path(out).resolve() if isinstance(out, Path) else Path(out)
+    _check_dir_path(d)
+    if not endpoint.startswith("tcp/"):
+        raise SecurityError(f"{endpoint}: a password lab connects over tcp/, not {endpoint.split('/', 1)[0]}/")
+    return f"{endpoint.split('#', 1)[0]}#{PASSWORD_ATTR}={d / identity}{PASSWORD_SUFFIX}"
+
+
+def lab_kind(out: Path) -> str:
+    """``password`` for a lab of ``--auth password`` (it has ``passwords.txt`` and no CA), else ``cert``."""
+    if (out / DICTIONARY_FILE).exists():
+        if (out / CA_FILE).exists():
+            raise SecurityError(f"{out}: holds both a CA ({CA_FILE}) and a password dictionary ({DICTIONARY_FILE}); "
+                                "keep certificate and password labs in separate directories")
+        return "password"
+    return "cert"
 
 
 def load_acl(out: Path) -> dict[str, Any]:
@@ -421,11 +556,11 @@ def _acl_problem(acl: dict[str, Any]) -> str | None:
     return None
 
 
-def acl_subjects(acl: dict[str, Any]) -> set[str]:
-    """The certificate common names the policy grants anything to."""
+def acl_subjects(acl: dict[str, Any], field: str = "cert_common_names") -> set[str]:
+    """The certificate common names (or ``usernames``) the policy grants anything to."""
     granted = {sid for p in acl["policies"] if isinstance(p, dict) and p.get("rules") for sid in p.get("subjects", [])}
     return {cn for s in acl["subjects"] if isinstance(s, dict) and s.get("id") in granted
-            for cn in s.get("cert_common_names", [])}
+            for cn in s.get(field, [])}
 
 
 def check_certificate(out: Path, name: str, ca_cert: Any, *, common_name: str | None = None) -> None:
@@ -459,12 +594,21 @@ def check_certificate(out: Path, name: str, ca_cert: Any, *, common_name: str | 
 
 @dataclass(frozen=True)
 class SecureLab:
-    """A checked certificate directory and its access-control policy, for one flow."""
+    """A checked certificate (or password) directory and its access-control policy, for one flow."""
 
     dir: Path
     acl: dict[str, Any]
+    kind: str = "cert"
+    """``cert``: mutual TLS; ``password``: Zenoh's user/password over plain TCP."""
+
+    @property
+    def scheme(self) -> str:
+        """The link protocol the router listens on and clients connect with."""
+        return "tcp" if self.kind == "password" else "tls"
 
     def client_endpoint(self, endpoint: str, identity: str) -> str:
+        if self.kind == "password":
+            return password_endpoint(endpoint, self.dir, identity)
         return client_endpoint(endpoint, self.dir, identity)
 
     def router_config(self, listen_endpoint: str) -> zenoh.Config:
@@ -473,10 +617,14 @@ class SecureLab:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("listen/endpoints", json.dumps([listen_endpoint]))
         conf.insert_json5("connect/endpoints", "[]")
-        conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+        conf.insert_json5("transport/link/protocols", json.dumps([self.scheme]))
         conf.insert_json5("transport/link/tx/queue/size/data", "16")  # as transport._config
-        for name, value in router_tls(self.dir).items():
-            conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
+        if self.kind == "password":
+            dictionary = str((self.dir / DICTIONARY_FILE).resolve())
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(dictionary))
+        else:
+            for name, value in router_tls(self.dir).items():
+                conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
         try:
             conf.insert_json5("access_control", json.dumps(self.acl))
         except zenoh.ZError as exc:
@@ -484,9 +632,10 @@ class SecureLab:
         return conf
 
     def open_router(self, listen_endpoint: str) -> zenoh.Session:
-        """The embedded router: TLS with client certificates from the lab CA, default-deny ACL."""
-        if not listen_endpoint.startswith("tls/"):
-            raise SecurityError(f"{listen_endpoint}: a secure router listens on tls/ only")
+        """The embedded router: TLS with client certificates from the lab CA (or user/password
+        over TCP), default-deny ACL."""
+        if not listen_endpoint.startswith(f"{self.scheme}/"):
+            raise SecurityError(f"{listen_endpoint}: a secure router of this lab listens on {self.scheme}/ only")
         conf = self.router_config(listen_endpoint)
         try:
             return zenoh.open(conf)
@@ -501,6 +650,8 @@ def open_lab(out: Path | str, flow: Flow, *, identities: Iterable[str] = ()) -> 
     if not out.is_dir():
         raise SecurityError(f"{out}: no such certificate directory (make one with `sonoflow certs FLOW --out {out}`)")
     _check_dir_path(out)
+    if lab_kind(out) == "password":
+        return _open_password_lab(out, flow, identities)
     x509 = _crypto()
     try:
         ca_cert = x509.load_pem_x509_certificate((out / CA_FILE).read_bytes())
@@ -517,6 +668,24 @@ def open_lab(out: Path | str, flow: Flow, *, identities: Iterable[str] = ()) -> 
                                 f"regenerate it with `sonoflow certs FLOW --out {out}`")
         check_certificate(out, name, ca_cert)
     return SecureLab(dir=out, acl=acl)
+
+
+def _open_password_lab(out: Path, flow: Flow, identities: Iterable[str]) -> SecureLab:
+    """A password lab: the dictionary parses, and every process has a policy by user name and a
+    password file that matches its dictionary line."""
+    users = load_dictionary(out / DICTIONARY_FILE)
+    acl = load_acl(out)
+    granted = acl_subjects(acl, "usernames")
+    for name in [*flow.operators, *identities]:
+        if name not in granted:
+            raise SecurityError(f"{out / ACL_FILE}: grants nothing to user {name!r}, so it could not take part; "
+                                f"regenerate it with `sonoflow certs FLOW --out {out} --auth password`")
+        path = out / f"{name}{PASSWORD_SUFFIX}"
+        if name not in users:
+            raise SecurityError(f"{out / DICTIONARY_FILE}: has no line for {name!r}")
+        if read_password(path) != users[name]:
+            raise SecurityError(f"{path}: does not match {name!r}'s line in {out / DICTIONARY_FILE}")
+    return SecureLab(dir=out, acl=acl, kind="password")
 
 
 def check_router_names(out: Path, names: Sequence[str]) -> None:

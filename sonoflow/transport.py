@@ -67,8 +67,17 @@ def open_router(listen_endpoint: str, *, shm: ShmSettings | None = None) -> zeno
 
 def open_client(connect_endpoint: str, *, shm: ShmSettings | None = None) -> zenoh.Session:
     """An operator's session: a client of one router, listening nowhere. ``shm``: the flow's
-    shared-memory settings (None: Zenoh's defaults)."""
+    shared-memory settings (None: Zenoh's defaults). An endpoint of a password lab names the
+    identity's password file (sonoflow/security.py), read here into the session config."""
+    auth: dict[str, str] = {}
+    if "#" in connect_endpoint:
+        from sonoflow.security import password_config, split_password_endpoint
+
+        connect_endpoint, password_file = split_password_endpoint(connect_endpoint)
+        auth = password_config(password_file) if password_file is not None else {}
     conf = _config("client", listen=[], connect=[connect_endpoint], shm=shm)
+    for name, value in auth.items():
+        conf.insert_json5(f"transport/auth/usrpwd/{name}", json.dumps(value))
     # Fail fast when the router is not there instead of retrying forever.
     conf.insert_json5("connect/timeout_ms", "10000")
     return zenoh.open(conf)
