@@ -165,7 +165,7 @@ class Pose:
         return out
 
     def __matmul__(self, other: Pose) -> Pose:
-        return Pose(self.position_m + self.rotation @ other.position_m, self.rotation @ other.rotation)
+        return Pose(self.position_m + np.dot(self.rotation, other.position_m), np.dot(self.rotation, other.rotation))
 
     def inverse(self) -> Pose:
         rot_t = self.rotation.T
@@ -173,6 +173,8 @@ class Pose:
 
     def apply(self, points_m: FloatArray) -> FloatArray:
         """Transform points given as ``(..., 3)`` from frame b into frame a."""
+        if isinstance(points_m, np.ndarray) and points_m.ndim <= 2:  # np.dot: matmul's BLAS call, less overhead
+            return np.asarray(np.dot(points_m, self.rotation.T) + self.position_m, dtype=np.float64)
         return np.asarray(points_m @ self.rotation.T + self.position_m, dtype=np.float64)
 
 
@@ -442,7 +444,7 @@ class HybridForceImpedanceController:
         target = reference.world_from_probe.position_m.tolist()
         twist = state.probe_twist_world.tolist()
         pos_err = _to_probe(rows, [p - t for p, t in zip(position, target, strict=True)])
-        rot_err = _to_probe(rows, rotation_vector_of_rows((rot @ reference.world_from_probe.rotation.T).tolist()))
+        rot_err = _to_probe(rows, rotation_vector_of_rows(np.dot(rot, reference.world_from_probe.rotation.T).tolist()))
         lin_vel = _to_probe(rows, twist[:3])
         ang_vel = _to_probe(rows, twist[3:])
         ref_vel = _to_probe(rows, reference.velocity_world_mps.tolist())
@@ -470,9 +472,9 @@ class HybridForceImpedanceController:
         with np.errstate(call=_raise_linalgerror_singular, invalid="call", over="ignore", divide="ignore",
                          under="ignore"):
             h_inv_jt = _umath_linalg.solve(mass, jac.T, signature="dd->d")
-            inertia = _umath_linalg.inv(jac @ h_inv_jt, signature="d->d")
+            inertia = _umath_linalg.inv(np.dot(jac, h_inv_jt), signature="d->d")
         if reference.acceleration_world_mps2 is not None:
-            inertial_world = (inertia[:, :3] @ reference.acceleration_world_mps2).tolist()
+            inertial_world = np.dot(inertia[:, :3], reference.acceleration_world_mps2).tolist()
             inertial = (*_to_probe(rows, inertial_world[:3]), *_to_probe(rows, inertial_world[3:]))
             wrench = [w + f for w, f in zip(wrench, inertial, strict=True)]
         if reference.force_axis_active:
@@ -507,7 +509,7 @@ class HybridForceImpedanceController:
         )
         # joint_torques with the projector applied without forming it:
         # N^T tau_0 = tau_0 - J^T (H^-1 J^T Lambda)^T tau_0.
-        task_null = inertia.T @ (h_inv_jt.T @ null_tau)
-        tau = jac.T @ (wrench_world - task_null) + state.bias_torques_nm + null_tau
+        task_null = np.dot(inertia.T, np.dot(h_inv_jt.T, null_tau))
+        tau = np.dot(jac.T, wrench_world - task_null) + state.bias_torques_nm + null_tau
         tau = np.minimum(np.maximum(tau, self._torque_min_nm), self._torque_max_nm)
         return ControlOutput(tau, np.array(wrench, dtype=np.float64), push_n, self.force_integral_n)

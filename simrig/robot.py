@@ -403,7 +403,7 @@ class RobotSim:
         """Probe tip frame in the world (z along the probe axis, out of the face)."""
         state = pb.getLinkState(self._robot, PROBE_LINK, computeForwardKinematics=1, physicsClientId=self._client)
         rotation = quat_to_matrix(state[5])
-        return Pose(np.asarray(state[4], dtype=np.float64) + rotation @ self._tip_local, rotation)
+        return Pose(np.asarray(state[4], dtype=np.float64) + np.dot(rotation, self._tip_local), rotation)
 
     def patient_from_probe(self) -> Pose:
         return self._patient_from_world @ self.world_from_probe()
@@ -471,7 +471,7 @@ class RobotSim:
         lin, ang = pb.calculateJacobian(robot, PROBE_LINK, self._jac_point, q, qd, self._zeros, physicsClientId=cid)
         jacobian = np.array((*lin, *ang), dtype=np.float64)
         qd_arr = np.array(qd, dtype=np.float64)
-        twist = jacobian @ qd_arr
+        twist = np.dot(jacobian, qd_arr)
         rot = self._patient_from_world.rotation
         return _Kinematics(
             q_rad=np.array(q, dtype=np.float64),
@@ -480,8 +480,8 @@ class RobotSim:
             patient_from_probe=self._patient_from_world @ world_from_probe,
             jacobian=jacobian,
             twist_world=twist,
-            linear_velocity_patient_mps=rot @ twist[:3],
-            angular_velocity_patient_rad_s=rot @ twist[3:],
+            linear_velocity_patient_mps=np.dot(rot, twist[:3]),
+            angular_velocity_patient_rad_s=np.dot(rot, twist[3:]),
             sensor_reading=tuple(states[ARM_JOINTS][2]),
         )
 
@@ -540,7 +540,7 @@ class RobotSim:
             pb.applyExternalForce(
                 self._robot,
                 PROBE_LINK,
-                (w.rotation @ self._contact.force_patient_n).tolist(),
+                np.dot(w.rotation, self._contact.force_patient_n).tolist(),
                 w.apply(self._contact.point_patient_m).tolist(),
                 pb.WORLD_FRAME,
                 physicsClientId=self._client,
@@ -560,11 +560,11 @@ class RobotSim:
         w = self._world_from_patient
         reference = ControlReference(
             world_from_probe=w @ decision.patient_from_probe_target,
-            velocity_world_mps=w.rotation @ decision.velocity_patient_mps,
+            velocity_world_mps=np.dot(w.rotation, decision.velocity_patient_mps),
             force_setpoint_n=decision.force_setpoint_n,
             force_axis_active=decision.force_axis_active,
             feedforward_force_n=decision.feedforward_force_n,
-            acceleration_world_mps2=w.rotation @ decision.acceleration_patient_mps2,
+            acceleration_world_mps2=np.dot(w.rotation, decision.acceleration_patient_mps2),
             speed_limit_mps=self.config.safety.max_speed_mps,
         )
         state = RobotState(

@@ -378,13 +378,14 @@ def tissue_contact(
 
     # Elastic tangential force: -dU/d(shift) with U = sum A h w(s).
     thickness_term = energy_per_strain - s * pressure  # d(h w(s))/dh at fixed penetration
-    tangential_x, tangential_y = (-area_m2 * (skin_grad @ pressure + thick_grad @ thickness_term)).tolist()
+    tangential = np.dot(skin_grad, pressure) + np.dot(thick_grad, thickness_term)
+    tangential_x, tangential_y = (-area_m2 * tangential).tolist()
 
     # Kelvin-Voigt normal damping on the penetration rate of each sample; the point velocity
     # v + w x r as one product with the cross-product matrix of w.
     wx, wy, wz = angular_velocity_patient_rad_s.tolist()
     rel = points - patient_from_probe.position_m
-    point_vel = rel @ np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]]) + linear_velocity_patient_mps
+    point_vel = np.dot(rel, np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]])) + linear_velocity_patient_mps
     penetration_rate = (skin_grad * point_vel[:, :2].T).sum(axis=0) - point_vel[:, 2]
     stiffness_pa = modulus * np.exp(gamma_s)
     viscous_pa = (config.viscous_time_s * stiffness_pa) * penetration_rate / h
@@ -403,7 +404,7 @@ def tissue_contact(
     )
     return ContactResult(
         force_patient_n=force,
-        point_patient_m=(normal_each @ points) / normal_n,
+        point_patient_m=np.dot(normal_each, points) / normal_n,
         normal_force_n=normal_n,
         max_penetration_m=float(penetration.max()),
         contact_fraction=float(np.count_nonzero(contact)) / n,
@@ -470,7 +471,7 @@ def _realistic_contact(
     if state.stiffness_enabled:
         m3 = state.modulus_factor(y + d * _Y_ROWS)  # rows: centre, +y, -y (the profile runs along y)
         m = m3[0]
-        energy_grad_y = float(((m3[1] - m3[2]) / (2 * d)) @ (h * energy_per_strain))
+        energy_grad_y = float(np.dot((m3[1] - m3[2]) / (2 * d), h * energy_per_strain))
         pressure = m * pressure
         thickness_term = m * thickness_term
         stiffness_pa = m * stiffness_pa
@@ -480,12 +481,13 @@ def _realistic_contact(
     else:
         total_pa = pressure
     # the memory acts on the face like the elastic pressure: through the skin slope
-    tangential_x, tangential_y = (-area_m2 * (skin_grad @ total_pa + thick_grad @ thickness_term)).tolist()
+    tangential = np.dot(skin_grad, total_pa) + np.dot(thick_grad, thickness_term)
+    tangential_x, tangential_y = (-area_m2 * tangential).tolist()
     tangential_y -= area_m2 * energy_grad_y
 
     wx, wy, wz = angular_velocity_patient_rad_s.tolist()
     rel = points - patient_from_probe.position_m
-    point_vel = rel @ np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]]) + linear_velocity_patient_mps
+    point_vel = np.dot(rel, np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]])) + linear_velocity_patient_mps
     if kernels is not None:
         normal_each = kernels.normal_per_sample(skin_grad, point_vel, lift_rate_mps, config.viscous_time_s,
                                                 stiffness_pa, h, total_pa, contact, area_m2)
@@ -512,7 +514,7 @@ def _realistic_contact(
     force = np.array([tangential_x + friction_x, tangential_y + friction_y, normal_n], dtype=np.float64)
     return ContactResult(
         force_patient_n=force,
-        point_patient_m=(normal_each @ points) / normal_n,
+        point_patient_m=np.dot(normal_each, points) / normal_n,
         normal_force_n=normal_n,
         max_penetration_m=float(penetration.max()),
         contact_fraction=float(np.count_nonzero(contact)) / n,
