@@ -10,6 +10,10 @@ and contact force for each, which must agree.  The controller's LAPACK calls (np
 inv vs their gufuncs) are timed on their own below, on the rig's own mass matrix and Jacobian.
 
     python benchmarks/bench_robot_step.py [--steps 3000]
+
+``--before COMMIT`` instead runs the whole step of the same rig in child processes on this tree and
+on ``git archive COMMIT`` of ``simrig`` (the code before the speed-up), alternating ``--rounds``
+times, and prints CPU us per step and the output hash of each (the hashes must agree).
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
+import subprocess
+import sys
+import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -98,11 +105,61 @@ def linalg_rows(sim: RobotSim, repeats: int) -> dict[str, float]:
     return {name: s / (5 * repeats) * 1e6 for name, s in spent.items()}
 
 
+def child(steps: int) -> None:
+    """One rig, whole steps only: prints ``us_per_step hash`` (run with the tree under test first on sys.path)."""
+    grid = GriddedTissue.from_surface(Patient.from_seed(7, bmi=21.0))
+    sweep = SweepConfig(length_m=0.2)
+    digest = hashlib.sha256()
+    with RobotSim(RigConfig.realistic("ati_gamma"), grid) as sim:
+        sim.step(1)  # numba and the cached kernels load outside the timing
+        start = time.process_time()
+        for _ in range(steps):
+            if sim.step_count % 10 == 0:
+                sim.submit_command(sweep_command(sim.sim_time_ns, 0, sweep, grid))
+            sim.step(1)
+            outputs_digest(sim, digest)
+        spent = time.process_time() - start
+    print(f"{spent / steps * 1e6:.1f} {digest.hexdigest()[:16]}")
+
+
+def before_after(commit: str, steps: int, rounds: int) -> None:
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    results: dict[str, list[tuple[float, str]]] = {"before": [], "after": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(["git", "archive", commit, "simrig"], cwd=root, check=True, capture_output=True)
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+        trees = {"before": tmp, "after": root}
+        for _ in range(rounds):
+            for name, tree in trees.items():
+                env = {**os.environ, "PYTHONPATH": os.pathsep.join([tree, root, os.path.join(root, "benchmarks")])}
+                out = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", "--steps", str(steps)],
+                                     cwd=root, env=env, check=True, capture_output=True, text=True).stdout.split()
+                results[name].append((float(out[-2]), out[-1]))
+    print(f"CPU: {cpu_model()}")
+    print(f"RobotSim(RigConfig.realistic('ati_gamma'), Patient seed 7 grid), {steps} steps per child, "
+          f"{rounds} rounds alternating; CPU us per 1 kHz step (median, min), output sha256")
+    for name, rows in results.items():
+        us = sorted(r[0] for r in rows)
+        print(f"  {name + (' (' + commit + ')' if name == 'before' else ' (this tree)'):26s} "
+              f"{us[len(us) // 2]:8.1f} {us[0]:8.1f}   {sorted({r[1] for r in rows})}")
+    b, a = (sorted(r[0] for r in rows)[rounds // 2] for rows in results.values())
+    print(f"  speed-up {b / a:.2f}x; x real time on one core: before {1e3 / b:.2f}, after {1e3 / a:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--chunk", type=int, default=50)
+    parser.add_argument("--before", metavar="COMMIT", help="compare whole steps with simrig at COMMIT")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.child:
+        child(args.steps)
+        return
+    if args.before:
+        before_after(args.before, args.steps, args.rounds)
+        return
 
     grid = GriddedTissue.from_surface(Patient.from_seed(7, bmi=21.0))
     sweep = SweepConfig(length_m=0.2)
