@@ -22,7 +22,8 @@ from simrig.tissue_models import Breathing, TissueRealism, TissueState
 pytest.importorskip("numba")
 
 
-def _run(monkeypatch: pytest.MonkeyPatch, mode: str, grid: GriddedTissue, realism: TissueRealism) -> list[ContactResult]:
+def _run(monkeypatch: pytest.MonkeyPatch, mode: str, grid: GriddedTissue,
+         realism: TissueRealism) -> list[ContactResult]:
     """Contact along a pressing, sliding, tilting path that also leaves the grid (edge clamping)
     and the skin (release), with the tissue memory carried from step to step."""
     monkeypatch.setenv("SIMRIG_CONTACT_KERNELS", mode)
