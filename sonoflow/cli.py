@@ -83,19 +83,23 @@ def _secure_lab(args: argparse.Namespace, flow: Any) -> Any:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from sonoflow.security import make_lab, make_password_lab, parse_consoles
+    from sonoflow.security import flow_identities, make_lab, make_password_lab, parse_consoles
 
     flow = _load(args)
     if args.auth == "password":
-        if args.host:
-            raise SonoflowError("--host names the router in its certificate; a password lab has none")
-        listen = args.listen if args.listen != "tls/0.0.0.0:7447" else "tcp/0.0.0.0:7447"
-        written = make_password_lab(flow, Path(args.out), consoles=parse_consoles(args.console), listen=listen)
-        print(f"wrote {len(written) - 3} passwords, {written[-3].name}, {written[-2].name} and {written[-1].name} "
-              f"to {args.out} (plain TCP: passwords authenticate but do not encrypt; docs/security.md)")
+        if args.host and not args.tls:
+            raise SonoflowError("--host names the router in its certificate; a password lab without --tls has none")
+        written = make_password_lab(flow, Path(args.out), consoles=parse_consoles(args.console),
+                                    listen=args.listen, tls=args.tls, hosts=args.host)
+        link = ("TLS: encrypted, the router checked by clients" if args.tls
+                else "plain TCP: passwords authenticate but do not encrypt")
+        print(f"wrote {len(flow_identities(flow, parse_consoles(args.console)))} passwords, the dictionary, "
+              f"{written[-2].name} and {written[-1].name} to {args.out} ({link}; docs/security.md)")
         return 0
+    if args.tls:
+        raise SonoflowError("--tls is for --auth password (a certificate lab is always TLS)")
     written = make_lab(flow, Path(args.out), consoles=parse_consoles(args.console), hosts=args.host,
-                       listen=args.listen)
+                       listen=args.listen or "tls/0.0.0.0:7447")
     print(f"wrote {len(written) - 3} certificates, the CA, {written[-2].name} and {written[-1].name} to {args.out} "
           f"(keep {Path(args.out) / 'ca.key'} private)")
     return 0
@@ -399,11 +403,14 @@ def build_parser(*, package_commands: bool = True) -> argparse.ArgumentParser:
                    help="an operator console that may publish on these inputs, e.g. console=robot.command")
     p.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="a DNS name or address the router is reached at, beside localhost (repeatable)")
-    p.add_argument("--listen", default="tls/0.0.0.0:7447",
-                   help="the listener of zenohd.json5 (outside router; tcp/0.0.0.0:7447 with --auth password)")
+    p.add_argument("--listen", default=None,
+                   help="the listener of zenohd.json5 (outside router; default tls/0.0.0.0:7447, "
+                        "tcp/0.0.0.0:7447 with --auth password and no --tls)")
     p.add_argument("--auth", choices=["cert", "password"], default="cert",
                    help="cert: mutual TLS with a lab CA; password: a user/password per process over plain TCP "
                         "(authenticates, does not encrypt)")
+    p.add_argument("--tls", action="store_true",
+                   help="with --auth password: TLS links too (a CA and the router's certificate, no client ones)")
     p.set_defaults(func=cmd_certs)
 
     p = sub.add_parser("check", help="validate a flow without running it")

@@ -356,15 +356,24 @@ def make_lab(flow: Flow, out: Path, *, consoles: Mapping[str, Sequence[str]] | N
 
 
 def make_password_lab(flow: Flow, out: Path, *, consoles: Mapping[str, Sequence[str]] | None = None,
-                      listen: str = "tcp/0.0.0.0:7447") -> list[Path]:
+                      listen: str | None = None, tls: bool = False, hosts: Sequence[str] = ()) -> list[Path]:
     """A password lab in ``out``: ``NAME.password`` per identity (kept if there is one), the router's
-    ``passwords.txt``, ``acl.json`` by user name and a ``zenohd.json5`` for an outside router."""
+    ``passwords.txt``, ``acl.json`` by user name and a ``zenohd.json5`` for an outside router.
+    ``tls``: also a CA and the router's certificate, so the links are encrypted (server-side TLS:
+    clients check the router, the router checks passwords)."""
     import secrets
 
     _check_dir_path(out)
     out.mkdir(parents=True, exist_ok=True)
     identities = flow_identities(flow, consoles)
+    if not tls and (out / CA_FILE).exists():
+        raise SecurityError(f"{out}: has a CA ({CA_FILE}), so `run --secure` would take it for a TLS lab; "
+                            "add --tls or use another directory")
     written: list[Path] = []
+    if tls:
+        ca = load_ca(out) if (out / CA_FILE).exists() and (out / CA_KEY_FILE).exists() else make_ca(out)
+        written.append(out / CA_FILE)
+        written.append(issue(out, ROUTER_NAME, ROUTER_CN, ca, server_names=["localhost", "127.0.0.1", *hosts]))
     lines = []
     for name in identities:
         path = out / f"{name}{PASSWORD_SUFFIX}"
@@ -377,8 +386,12 @@ def make_password_lab(flow: Flow, out: Path, *, consoles: Mapping[str, Sequence[
     acl = access_control(identities, flow.namespace, subject_field="usernames")
     (out / ACL_FILE).write_text(json.dumps(acl, indent=2) + "\n")
     written.append(out / ACL_FILE)
-    zenohd = {"mode": "router", "listen": {"endpoints": [listen]}, "scouting": {"multicast": {"enabled": False}},
-              "transport": {"link": {"protocols": ["tcp"]},
+    link: dict[str, Any] = {"protocols": ["tls" if tls else "tcp"]}
+    if tls:
+        link["tls"] = {**router_tls(out), "enable_mtls": False}
+    zenohd = {"mode": "router", "listen": {"endpoints": [listen or f"{link['protocols'][0]}/0.0.0.0:7447"]},
+              "scouting": {"multicast": {"enabled": False}},
+              "transport": {"link": link,
                             "auth": {"usrpwd": {"dictionary_file": str((out / DICTIONARY_FILE).resolve())}}},
               "access_control": acl}
     (out / ZENOHD_FILE).write_text(json.dumps(zenohd, indent=2) + "\n")
@@ -483,24 +496,23 @@ def client_endpoint(endpoint: str, out: Path | str, identity: str) -> str:
             f"connect_private_key_file={d / identity}.key;enable_mtls=true")
 
 
-def password_endpoint(endpoint: str, out: Path | str, identity: str) -> str:
-    """``endpoint`` (``tcp/host:port``) naming ``identity``'s password file, which the client reads
-    (``transport.open_client``); ``out`` as a string is taken as it is."""
+def password_endpoint(endpoint: str, out: Path | str, identity: str, *, tls: bool = False) -> str:
+    """``endpoint`` (``tcp/host:port``, or ``tls/`` with the lab CA attached) naming ``identity``'s
+    password file, which the client reads (``transport.open_client``); ``out`` as a string is taken
+    as it is."""
     d = Path(out).resolve() if isinstance(out, Path) else Path(out)
     _check_dir_path(d)
-    if not endpoint.startswith("tcp/"):
-        raise SecurityError(f"{endpoint}: a password lab connects over tcp/, not {endpoint.split('/', 1)[0]}/")
-    return f"{endpoint.split('#', 1)[0]}#{PASSWORD_ATTR}={d / identity}{PASSWORD_SUFFIX}"
+    scheme = "tls" if tls else "tcp"
+    if not endpoint.startswith(f"{scheme}/"):
+        raise SecurityError(f"{endpoint}: this password lab connects over {scheme}/, not {endpoint.split('/', 1)[0]}/")
+    ca = f"root_ca_certificate_file={d / CA_FILE};" if tls else ""
+    return f"{endpoint.split('#', 1)[0]}#{ca}{PASSWORD_ATTR}={d / identity}{PASSWORD_SUFFIX}"
 
 
 def lab_kind(out: Path) -> str:
-    """``password`` for a lab of ``--auth password`` (it has ``passwords.txt`` and no CA), else ``cert``."""
-    if (out / DICTIONARY_FILE).exists():
-        if (out / CA_FILE).exists():
-            raise SecurityError(f"{out}: holds both a CA ({CA_FILE}) and a password dictionary ({DICTIONARY_FILE}); "
-                                "keep certificate and password labs in separate directories")
-        return "password"
-    return "cert"
+    """``password`` for a lab of ``--auth password`` (it has ``passwords.txt``; with ``--tls`` a CA
+    too), else ``cert``."""
+    return "password" if (out / DICTIONARY_FILE).exists() else "cert"
 
 
 def load_acl(out: Path) -> dict[str, Any]:
@@ -599,16 +611,18 @@ class SecureLab:
     dir: Path
     acl: dict[str, Any]
     kind: str = "cert"
-    """``cert``: mutual TLS; ``password``: Zenoh's user/password over plain TCP."""
+    """``cert``: mutual TLS; ``password``: Zenoh's user/password over plain TCP (or TLS)."""
+    tls: bool = True
+    """Links are TLS (always for ``cert``; for ``password`` when the lab has a CA)."""
 
     @property
     def scheme(self) -> str:
         """The link protocol the router listens on and clients connect with."""
-        return "tcp" if self.kind == "password" else "tls"
+        return "tls" if self.tls else "tcp"
 
     def client_endpoint(self, endpoint: str, identity: str) -> str:
         if self.kind == "password":
-            return password_endpoint(endpoint, self.dir, identity)
+            return password_endpoint(endpoint, self.dir, identity, tls=self.tls)
         return client_endpoint(endpoint, self.dir, identity)
 
     def router_config(self, listen_endpoint: str) -> zenoh.Config:
@@ -622,8 +636,9 @@ class SecureLab:
         if self.kind == "password":
             dictionary = str((self.dir / DICTIONARY_FILE).resolve())
             conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(dictionary))
-        else:
-            for name, value in router_tls(self.dir).items():
+        if self.tls:
+            mtls = {"enable_mtls": self.kind == "cert"}  # a password lab has no client certificates
+            for name, value in {**router_tls(self.dir), **mtls}.items():
                 conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
         try:
             conf.insert_json5("access_control", json.dumps(self.acl))
@@ -685,7 +700,15 @@ def _open_password_lab(out: Path, flow: Flow, identities: Iterable[str]) -> Secu
             raise SecurityError(f"{out / DICTIONARY_FILE}: has no line for {name!r}")
         if read_password(path) != users[name]:
             raise SecurityError(f"{path}: does not match {name!r}'s line in {out / DICTIONARY_FILE}")
-    return SecureLab(dir=out, acl=acl, kind="password")
+    tls = (out / CA_FILE).exists()
+    if tls:  # --tls: the router's certificate from the lab CA, as for a certificate lab
+        x509 = _crypto()
+        try:
+            ca_cert = x509.load_pem_x509_certificate((out / CA_FILE).read_bytes())
+        except ValueError as exc:
+            raise SecurityError(f"{out / CA_FILE}: not a PEM certificate: {exc}") from exc
+        check_certificate(out, ROUTER_NAME, ca_cert, common_name=ROUTER_CN)
+    return SecureLab(dir=out, acl=acl, kind="password", tls=tls)
 
 
 def check_router_names(out: Path, names: Sequence[str]) -> None:

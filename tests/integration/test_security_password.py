@@ -200,8 +200,8 @@ def test_a_broken_password_lab_gives_a_clear_error(flow: Flow, lab: Path, tmp_pa
         open_lab(broken("mismatch", lambda d: (d / "robot.password").write_text("other\n")), flow)
     with pytest.raises(SecurityError, match=r"us\.password: cannot read the password file"):
         open_lab(broken("missing", lambda d: (d / "us.password").unlink()), flow)
-    with pytest.raises(SecurityError, match=r"holds both a CA"):
-        open_lab(broken("both", lambda d: (d / "ca.pem").write_text("")), flow)
+    with pytest.raises(SecurityError, match=r"ca\.pem: not a PEM certificate"):  # a CA makes it a TLS lab
+        open_lab(broken("bad-ca", lambda d: (d / "ca.pem").write_text("")), flow)
 
     def drop_us(d: Path) -> None:
         acl = json.loads((d / "acl.json").read_text())
@@ -213,7 +213,8 @@ def test_a_broken_password_lab_gives_a_clear_error(flow: Flow, lab: Path, tmp_pa
     # What our check guards against: Zenoh itself refuses the router, with a less helpful message.
     unchecked = broken("zenoh-only", lambda d: (d / DICTIONARY_FILE).write_text("planner secret\n"))
     with pytest.raises(SecurityError, match=r"router did not start.*Invalid user-password dictionary file"):
-        SecureLab(dir=unchecked, acl=json.loads((unchecked / "acl.json").read_text()), kind="password").open_router(
+        SecureLab(dir=unchecked, acl=json.loads((unchecked / "acl.json").read_text()), kind="password",
+                  tls=False).open_router(
             f"tcp/127.0.0.1:{free_loopback_port()}")
 
 
@@ -262,3 +263,54 @@ def test_compose_refuses_a_password_lab_with_a_message(lab: Path) -> None:
     result = run_cli("compose", FLOW_FILE, "--secure", str(lab))
     assert result.returncode == 2
     assert "compose supports certificate labs only" in result.stderr
+
+
+# -- passwords over TLS (`certs --auth password --tls`) -------------------------------------------
+@pytest.fixture(scope="module")
+def tls_lab(flow: Flow, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("plab-tls")
+    make_password_lab(flow, out, tls=True)
+    return out
+
+
+def tls_client(endpoint: str, lab: Path, user: str | None, password: str | None) -> zenoh.Session:
+    """A TLS client that trusts the lab CA, with the given credentials, giving up after 2 s."""
+    return quick_client(f"{endpoint}#root_ca_certificate_file={lab / 'ca.pem'}", user, password)
+
+
+def test_passwords_over_tls_command_the_robot_and_shut_out_the_rest(flow: Flow, tls_lab: Path) -> None:
+    secure = open_lab(tls_lab, flow, identities=[RECORDER_ID])
+    assert (secure.kind, secure.scheme) == ("password", "tls")
+    port = free_loopback_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    router = secure.open_router(endpoint)
+    try:
+        robot = open_client(secure.client_endpoint(endpoint, "robot"))
+        planner = open_client(secure.client_endpoint(endpoint, "planner"))
+        try:
+            inbox = Inbox()
+            robot.declare_subscriber(COMMAND_KEY, inbox)
+            publisher = SequencedPublisher(planner, COMMAND_KEY, "sonoflow_msgs/msg/Sample")
+            keep_putting(lambda: publisher.put(b"planner"), lambda: inbox.wait_for(b"planner", 0))
+            assert inbox.wait_for(b"planner"), "the planner's command did not reach the robot over TLS"
+            planner_password = (tls_lab / "planner.password").read_text().strip()
+            with pytest.raises(zenoh.ZError, match="Timeout"):
+                tls_client(endpoint, tls_lab, "planner", "not-the-password")
+            with pytest.raises(zenoh.ZError, match="Timeout"):
+                tls_client(endpoint, tls_lab, None, None)
+            with pytest.raises(zenoh.ZError, match="Timeout"):  # the right password, but not over TLS
+                quick_client(f"tcp/127.0.0.1:{port}", "planner", planner_password)
+            time.sleep(0.3)
+            assert inbox.payloads() == {b"planner"}
+        finally:
+            planner.close()
+            robot.close()
+    finally:
+        router.close()
+
+
+def test_a_flow_runs_with_passwords_over_tls(tls_lab: Path, tmp_path: Path) -> None:
+    out = tmp_path / "tls.mcap"
+    result = run_cli("run", FLOW_FILE, "--record", str(out), "--rate", "max", "--secure", str(tls_lab), timeout=180)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert len(payloads_by_key(out)["secure/us/filtered"]) == 50

@@ -110,3 +110,20 @@ def test_a_bad_password_file_is_a_clear_error(tmp_path: Path) -> None:
     (tmp_path / "robot.txt").write_text("secret\n")
     with pytest.raises(SecurityError, match=r"is named IDENTITY\.password"):
         password_config(tmp_path / "robot.txt")
+
+
+def test_a_password_lab_with_tls_has_a_ca_and_a_router_certificate_only(rig: Flow, tmp_path: Path) -> None:
+    make_password_lab(rig, tmp_path, tls=True, hosts=["rig.lab"])
+    assert {p.name for p in tmp_path.glob("*.pem")} == {"ca.pem", "router.pem"}  # no client certificates
+    lab = open_lab(tmp_path, rig)
+    assert (lab.kind, lab.tls, lab.scheme) == ("password", True, "tls")
+    endpoint = lab.client_endpoint("tls/rig.lab:7447", "robot")
+    assert endpoint == (f"tls/rig.lab:7447#root_ca_certificate_file={tmp_path}/ca.pem;"
+                        f"sonoflow_password_file={tmp_path}/robot.password")
+    assert split_password_endpoint(endpoint) == (f"tls/rig.lab:7447#root_ca_certificate_file={tmp_path}/ca.pem",
+                                                 tmp_path / "robot.password")
+    conf = zenoh.Config.from_file(str(tmp_path / "zenohd.json5"))
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
+    with pytest.raises(SecurityError, match="add --tls or use another directory"):
+        make_password_lab(rig, tmp_path)  # a plain password lab beside a CA would be read as a TLS lab
