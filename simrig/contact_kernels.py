@@ -34,3 +34,21 @@ def impl() -> ModuleType:
     from simrig import _contact_kernels_numba
 
     return _contact_kernels_numba
+
+
+def warm() -> None:
+    """Load numba and the cached kernels now (about 0.7 s of CPU the first time in a process), so
+    that the first contact step of a running flow does not pay it; pure calls on dummy inputs of
+    the types the contact model passes, no state touched."""
+    if not enabled():
+        return
+    import numpy as np
+
+    kernels = impl()
+    points = np.zeros((1, 3))
+    corners = np.zeros((8, 1))
+    skin, thick, _, s, gamma_s, _ = kernels.grid_strain(points, 5e-4, 0.0, corners, 1, 0.0, 0.0, 1e-3, 1e-3, 2, 2,
+                                                        2e-3, 3.0)
+    _, _, _, stiffness, skin_grad, _ = kernels.layer_terms(skin, thick, s, gamma_s, np.expm1(gamma_s), 8e4, 3.0,
+                                                           5e-4)
+    kernels.normal_per_sample(skin_grad, points, 0.0, 0.01, stiffness, thick[0], s, s > 0.0, 1e-5)

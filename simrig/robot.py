@@ -28,6 +28,7 @@ import pybullet as pb
 import pybullet_data
 from numpy.typing import ArrayLike, NDArray
 
+from simrig import contact_kernels
 from simrig.controller import (
     ControllerConfig,
     ControlOutput,
@@ -52,6 +53,7 @@ from simrig.tissue_contact import (
     TRANSVERSE_QUAT_XYZW,
     ContactConfig,
     ContactResult,
+    GriddedTissue,
     TissueSurface,
     face_samples_probe_m,
     tissue_contact,
@@ -249,6 +251,8 @@ class RobotSim:
         self._tissue: TissueState | None = None
         if cfg.tissue.any_enabled:
             self._tissue = TissueState(cfg.tissue, np.random.default_rng(tissue_seq))
+            if isinstance(surface, GriddedTissue):
+                contact_kernels.warm()  # here, not in the first step of a running flow
         self._controller = HybridForceImpedanceController(cfg.controller, rest)
         self._safety = SafetySupervisor(cfg.safety, cfg.controller.dt_s)
         self._torques = np.zeros(ARM_JOINTS)
