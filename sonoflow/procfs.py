@@ -17,6 +17,19 @@ from pathlib import Path
 CLOCK_TICK_NS = 1_000_000_000 // os.sysconf("SC_CLK_TCK")
 
 
+def cpu_model() -> str:
+    """The CPU's model name, core count and current clock, printed beside every figure."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return os.uname().machine
+    lines = info.splitlines()
+    name = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), os.uname().machine)
+    mhz = [float(ln.split(":", 1)[1]) for ln in lines if ln.startswith("cpu MHz")]
+    clock = f", {sum(mhz) / len(mhz):.0f} MHz now" if mhz else ""
+    return f"{name}, {os.cpu_count()} cores{clock}"
+
+
 def cpu_ns(pid: int) -> int | None:
     """utime + stime of ``pid`` (clock-tick resolution), None once it is gone."""
     try:

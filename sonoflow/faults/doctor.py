@@ -67,7 +67,7 @@ def render(results: list[ScenarioResult], *, cpu: str, profile: str, seconds: di
 def main(profile: str, only: str | None, out: IO[str] = sys.stdout) -> int:
     """Run the scenarios (or one); 0 when every scenario behaved, 1 when one did not, 2 for a bad name."""
     from sonoflow.errors import SonoflowError
-    from sonoflow.faults.rig import cpu_model
+    from sonoflow.procfs import cpu_model
 
     scenarios = available()
     if only is not None and only not in scenarios:

@@ -18,7 +18,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from sonoflow.faults import ScenarioResult
-from sonoflow.faults.rig import RunningFlow, ScenarioError, percentile, running_flow
+from sonoflow.faults.rig import KeyCount, RunningFlow, ScenarioError, percentile, running_flow
 
 NAME = "operator-kill"
 KILLS = {"quick": 3, "full": 20}
@@ -49,23 +48,6 @@ operators:
     inputs: {{signal: {{source: source/signal, queue_size: {queue}}}}}
     restart: {{policy: on-failure, max: {kills}, backoff_s: 0.0}}
 """
-
-
-class _Counter:
-    """Counts a key's messages; wakes a waiter when a target count is reached."""
-
-    def __init__(self) -> None:
-        self.count = 0
-        self.cond = threading.Condition()
-
-    def on_sample(self, _sample: object) -> None:
-        with self.cond:
-            self.count += 1
-            self.cond.notify_all()
-
-    def wait_for(self, count: int, timeout_s: float) -> bool:
-        with self.cond:
-            return self.cond.wait_for(lambda: self.count >= count, timeout_s)
 
 
 def torch_import_s() -> float:
@@ -102,7 +84,7 @@ def _kill_pass(kills: int, rng: np.random.Generator, run_args: tuple[str, ...], 
         rec = workdir / "rec.mcap"
         text = FLOW.format(name=name, seed=SEED, kills=kills, queue=QUEUE_SIZE)
         with running_flow(workdir, name, text, "--record", str(rec), "--grace", "2", *run_args) as flow:
-            outputs = _Counter()
+            outputs = KeyCount()
             flow.subscribe(f"{name}/filter/filtered", outputs.on_sample)
             if flow.wait_token("filter", alive=True, after_s=0.0, timeout_s=90) is None:
                 raise ScenarioError(f"the filter never became ready: {flow.log()[-2000:]}")

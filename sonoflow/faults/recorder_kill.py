@@ -13,13 +13,12 @@ import os
 import signal
 import subprocess
 import tempfile
-import threading
 from pathlib import Path
 
 import numpy as np
 
 from sonoflow.faults import ScenarioResult
-from sonoflow.faults.rig import REPO, ScenarioError, percentile, running_flow, sonoflow_argv
+from sonoflow.faults.rig import REPO, KeyCount, ScenarioError, percentile, running_flow, sonoflow_argv
 
 NAME = "recorder-kill"
 KILLS = {"quick": 3, "full": 20}
@@ -35,26 +34,6 @@ operators:
     config: {{duration_s: 600.0, width: 64, height: 48}}
     inputs: {{frame_tick: timer/hz/30, sample_tick: timer/ms/4}}
 """
-
-
-class _Last:
-    """The newest payload on a key and how many came, as seen by our own subscriber."""
-
-    def __init__(self) -> None:
-        self.count = 0
-        self.payload = b""
-        self.cond = threading.Condition()
-
-    def on_sample(self, sample: object) -> None:
-        payload = sample.payload.to_bytes()  # type: ignore[attr-defined]
-        with self.cond:
-            self.count += 1
-            self.payload = payload
-            self.cond.notify_all()
-
-    def wait_for(self, count: int, timeout_s: float) -> bool:
-        with self.cond:
-            return self.cond.wait_for(lambda: self.count >= count, timeout_s)
 
 
 def run(profile: str = "quick") -> ScenarioResult:
@@ -103,7 +82,7 @@ def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[floa
         rec, fixed = workdir / "cut.mcap", workdir / "fixed.mcap"
         with running_flow(workdir, name, FLOW.format(name=name, seed=index), "--record", str(rec),
                           "--grace", "1") as flow:
-            seen = _Last()
+            seen = KeyCount()
             flow.subscribe(key, seen.on_sample)
             if not seen.wait_for(after_messages, 90):
                 raise ScenarioError(f"run {index + 1}: only {seen.count} source messages came: {flow.log()[-2000:]}")

@@ -36,14 +36,24 @@ class ScenarioError(SonoflowError):
     """A scenario could not inject its fault (the flow did not start, a process was not found)."""
 
 
-def cpu_model() -> str:
-    """The CPU's model name and core count, printed above the doctor's table."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        return os.uname().machine
-    name = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), os.uname().machine)
-    return f"{name}, {os.cpu_count()} cores"
+class KeyCount:
+    """A subscriber's count of a key's messages and its newest payload; wakes a waiter at a count."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.payload = b""
+        self.cond = threading.Condition()
+
+    def on_sample(self, sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        with self.cond:
+            self.count += 1
+            self.payload = payload
+            self.cond.notify_all()
+
+    def wait_for(self, count: int, timeout_s: float) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: self.count >= count, timeout_s)
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, *, poll_s: float = 0.01) -> bool:
