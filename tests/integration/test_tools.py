@@ -142,10 +142,14 @@ def test_a_stalled_subscriber_does_not_stall_the_flow(tmp_path: Path) -> None:
             frozen.wait()
     assert proc.returncode == 0, err
     recording = read_recording(rec)
-    assert all(v == "0" for v in recording.metadata["sonoflow.missed"].values()), recording.metadata
+    # A frozen subscriber could block the publisher (a stall) or fill a queue the others share (a
+    # run of losses to the recorder for the rest of the freeze): either is a gap of seconds in the
+    # recorded stream. Zero loss is not asserted: in wall time a loaded machine may drop a message
+    # to the recorder by itself (1 run in 14 under with-load 2), and the recording counts it.
     stamps = [m.log_time_ns for m in recording.messages(keys=["demo/source/image"])]
     worst_gap_s = max(b - a for a, b in itertools.pairwise(stamps)) / 1e9
-    assert worst_gap_s < 0.5, f"image stream paused {worst_gap_s:.2f} s while a subscriber was frozen"
+    missed = recording.metadata["sonoflow.missed"]
+    assert worst_gap_s < 0.5, f"image stream paused {worst_gap_s:.2f} s while a subscriber was frozen ({missed=})"
 
 
 def test_run_can_join_an_external_router(tmp_path: Path) -> None:
