@@ -44,7 +44,7 @@ from operators.levels.classifier import (
     predict,
 )
 from operators.levels.dataset import resize_frame
-from operators.levels.train import cpu_model
+from sonoflow.procfs import cpu_model
 
 
 def timed(run: Callable[[np.ndarray], Any], frames: list[np.ndarray], warmup: int = 3) -> tuple[float, float, float]:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import platform
 import statistics
 import sys
 import time
@@ -29,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from simrig.patient import Patient
 from simrig.ultrasound import probe_pose
+from sonoflow.procfs import cpu_model
 
 #: The L8-3 frame the emulator labels: 256 lines over 38 mm, 576 samples of 0.125 mm (72 mm),
 #: asked for in blocks of 64 lines (``simrig.ultrasound``'s _BLOCK_LINES).
@@ -45,16 +45,6 @@ def frame_calls(world_from_probe: np.ndarray) -> list[tuple[np.ndarray, np.ndarr
     pts = pts.astype(np.float32)
     return [tuple(np.ascontiguousarray(pts[a : a + BLOCK_LINES, :, c]) for c in range(3))  # type: ignore[misc]
             for a in range(0, N_LINES, BLOCK_LINES)]
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def main() -> None:
@@ -81,7 +71,7 @@ def main() -> None:
         ("transverse, sacrum", -0.02, "transverse"),
         ("paramedian sagittal, L3", truth["spinous_y_m"]["L3"], "paramedian_sagittal"),
     ]
-    print(f"CPU: {_cpu_model()}; subject seed {args.seed}: {patient.params}")
+    print(f"CPU: {cpu_model()}; subject seed {args.seed}: {patient.params}")
     print(f"label lookup per 256x576 frame (ms, fastest of {args.repeat}); baseline: {args.baseline}")
     print(f"{'view':28s} {'calls':>5s} {'samples':>8s} {'ms/frame':>9s} {'baseline':>9s}")
     totals, base_totals = [], []

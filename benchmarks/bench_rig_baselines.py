@@ -55,6 +55,7 @@ from simrig.robot import RigConfig, RobotSim
 from simrig.sweep import SweepConfig, sweep_command, sweep_duration_ns
 from simrig.tissue_contact import GriddedTissue
 from simrig.tissue_models import TissueRealism
+from sonoflow.procfs import cpu_model
 
 FloatArray = NDArray[np.float64]
 
@@ -72,18 +73,6 @@ BAND_HZ = (0.2, 1.2)
 PEAK_MIN_DISTANCE_M = 0.015
 PEAK_TOLERANCE_M = 0.015  # under half the smallest lumbar spacing: a peak cannot serve two levels
 SPEED_MPS = 0.020
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            info = handle.read()
-        name = next(line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name"))
-        mhz = [float(line.split(":", 1)[1]) for line in info.splitlines() if line.startswith("cpu MHz")]
-        cores = sum(1 for line in info.splitlines() if line.startswith("processor"))
-        return f"{name}, {cores} cores" + (f", {np.mean(mhz):.0f} MHz now" if mhz else "")
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
 
 
 # --------------------------------------------------------------------------- the sweep

@@ -31,19 +31,9 @@ from simrig.tissue_contact import (
     face_samples_probe_m,
     tissue_contact,
 )
+from sonoflow.procfs import cpu_model
 
 Timed = Callable[[], float]  # runs the case once, returns the wall seconds of its stepping
-
-
-def cpu_model() -> str:
-    """Model name and core count from /proc/cpuinfo, so figures from different machines are not confused."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            lines = handle.read().splitlines()
-        name = next(line.split(":", 1)[1].strip() for line in lines if line.startswith("model name"))
-        return f"{name}, {sum(line.startswith('processor') for line in lines)} cores"
-    except (OSError, StopIteration):
-        return "unknown"
 
 
 def bare_physics(steps: int) -> Timed:

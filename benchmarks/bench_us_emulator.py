@@ -51,7 +51,7 @@ from simrig.ultrasound import (  # noqa: E402
     render_frame_reference,
 )
 from simrig.us import kernels  # noqa: E402
-from simrig.us.realism import cpu_model  # noqa: E402
+from sonoflow.procfs import cpu_model  # noqa: E402
 
 #: The emulator before the issue-9 work (the commit before ``simrig/us/`` existed).
 BEFORE_REV = "6388e70"

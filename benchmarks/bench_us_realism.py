@@ -33,13 +33,13 @@ from simrig.ultrasound import (
 )
 from simrig.us.realism import (
     bone_echo_stats,
-    cpu_model,
     grey_histogram,
     homogeneous_patches,
     imaged_region,
     load_real,
     speckle_correlation_mm,
 )
+from sonoflow.procfs import cpu_model
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real_us"
 

@@ -35,7 +35,7 @@ import simrig.us.render as render  # noqa: E402
 from simrig.patient import Patient  # noqa: E402
 from simrig.ultrasound import ProbeGeometry, draw_session_settings, probe_pose  # noqa: E402
 from simrig.us import kernels  # noqa: E402
-from simrig.us.realism import cpu_model  # noqa: E402
+from sonoflow.procfs import cpu_model  # noqa: E402
 
 #: (module, function, row name): the stages as render_frame calls them.
 STAGES = [

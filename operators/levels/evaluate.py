@@ -461,7 +461,7 @@ def evaluate(root: Path, classifier_path: Path, out: Path, *, tcn_paths: Sequenc
 
     from operators.levels.classifier import load_classifier, predict
     from operators.levels.tcn import load_tcn
-    from operators.levels.train import cpu_model
+    from sonoflow.procfs import cpu_model
 
     say = progress or (lambda _: None)
     start = time.perf_counter()

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import math
-import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -34,6 +33,7 @@ from operators.levels.dataset import (
     load_subject,
     manifest_sha256,
 )
+from sonoflow.procfs import cpu_model
 
 Progress = Callable[[str], None]
 
@@ -63,17 +63,6 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
             raise DatasetError("epochs and batch size must be at least 1 and the learning rate positive")
-
-
-def cpu_model() -> str:
-    """The CPU's name and core count (for the metadata and benchmarks)."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-        name = next(line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name"))
-        cores = sum(1 for line in info.splitlines() if line.startswith("processor"))
-        return f"{name}, {cores} cores"
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
 
 
 # --------------------------------------------------------------------------- metrics

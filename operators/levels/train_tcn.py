@@ -123,7 +123,8 @@ def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, mo
 
     from operators.levels.classifier import file_sha256, load_classifier
     from operators.levels.tcn import save_tcn, train_tcn
-    from operators.levels.train import cpu_model, subject_split
+    from operators.levels.train import subject_split
+    from sonoflow.procfs import cpu_model
 
     say = progress or (lambda _: None)
     bad = [m for m in modes if m not in SIGNAL_CHANNELS]

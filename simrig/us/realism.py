@@ -29,19 +29,6 @@ from operators.plus import sequence as plus_sequence
 U8 = NDArray[np.uint8]
 
 
-def cpu_model() -> str:
-    """The CPU's model name and current clock from ``/proc/cpuinfo`` (benchmarks print it)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return "unknown CPU"
-    name = re.search(r"^model name\s*:\s*(.+)$", text, re.M)
-    mhz = re.search(r"^cpu MHz\s*:\s*([0-9.]+)", text, re.M)
-    cores = len(re.findall(r"^processor\s*:", text, re.M))
-    return f"{name.group(1).strip() if name else 'unknown'}, {cores} cores" + (
-        f", {float(mhz.group(1)):.0f} MHz now" if mhz else "")
-
-
 @dataclass(frozen=True)
 class RealSequence:
     """Frames ``(n, rows, cols)`` of a MetaImage sequence and their pixel size (depth, lateral) in mm."""
