@@ -349,11 +349,11 @@ def cmd_compose(args: argparse.Namespace) -> int:
         from sonoflow.security import check_router_names, open_lab
 
         lab = open_lab(args.secure, flow, identities=[RECORDER_ID] if flow.record else [])
-        if lab.kind != "cert":
-            raise SonoflowError(f"compose --secure {args.secure}: compose supports certificate labs only "
-                                "(`sonoflow certs FLOW --out DIR --host zenoh`), not password labs")
-        check_router_names(lab.dir, [ROUTER_SERVICE])
-    text = compose_yaml(flow, args.flow, secure=args.secure)
+        if lab.tls:  # a password lab without --tls has no router certificate
+            check_router_names(lab.dir, [ROUTER_SERVICE])
+        text = compose_yaml(flow, args.flow, secure=args.secure, auth=lab.kind, tls=lab.tls)
+    else:
+        text = compose_yaml(flow, args.flow)
     if args.out:
         Path(args.out).write_text(text)
         print(f"wrote {args.out}")
@@ -473,8 +473,9 @@ def build_parser(*, package_commands: bool = True) -> argparse.ArgumentParser:
     p = sub.add_parser("compose", help="write a compose file for the flow")
     _flow_args(p)
     p.add_argument("--out", metavar="PATH")
-    p.add_argument("--secure", metavar="DIR", help="mutual TLS and access control with the certificates of "
-                   "`sonoflow certs FLOW --out DIR --host zenoh` (DIR relative to the compose file)")
+    p.add_argument("--secure", metavar="DIR", help="access control with the lab of `sonoflow certs FLOW --out DIR "
+                   "--host zenoh` (mutual TLS) or of `certs --auth password [--tls --host zenoh]` "
+                   "(DIR relative to the compose file)")
     p.set_defaults(func=cmd_compose)
 
     p = sub.add_parser("doctor", help="inject faults into small flows and print how the rig reacted (Markdown)")

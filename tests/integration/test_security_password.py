@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -17,6 +19,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from sonoflow.compose import compose_yaml
 from sonoflow.flow import Flow, load_flow
 from sonoflow.protocol import RECORDER_ID, Control, control_key
 from sonoflow.security import (
@@ -28,7 +31,7 @@ from sonoflow.security import (
     password_endpoint,
 )
 from sonoflow.transport import SequencedPublisher, free_loopback_port, open_client
-from tests.conftest import REPO, payloads_by_key, run_cli
+from tests.conftest import REPO, payloads_by_key, run_cli, sonoflow_cmd
 
 pytestmark = pytest.mark.slow
 
@@ -259,10 +262,100 @@ def test_a_flow_runs_through_an_outside_router_made_from_the_password_zenohd_jso
     assert len(payloads_by_key(out)["secure/us/filtered"]) == 50
 
 
-def test_compose_refuses_a_password_lab_with_a_message(lab: Path) -> None:
+def _stage_mounts(volumes: list[str], compose_dir: Path, mount: str, into: Path) -> None:
+    """What compose's bind mounts give a container: only the listed files, under ``into`` instead
+    of ``mount``."""
+    for volume in volumes:
+        host, target, *_ = volume.split(":")
+        if not target.startswith(mount + "/"):
+            continue
+        dest = into / target.removeprefix(mount + "/")
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(compose_dir / host, dest)
+
+
+def _router_from_command(argv: list[str]) -> zenoh.Config:
+    """zenohd's ``-c FILE --cfg KEY:JSON5 ...`` as a router config (the image's zenohd is not here)."""
+    conf: zenoh.Config | None = None
+    items = iter(argv)
+    for arg in items:
+        if arg == "-c":
+            conf = zenoh.Config.from_file(next(items))
+        elif arg == "--cfg":
+            assert conf is not None, "the router command gives --cfg before -c"
+            key, value = next(items).split(":", 1)
+            conf.insert_json5(key, value)
+        else:
+            raise AssertionError(f"unexpected router argument {arg!r}")
+    assert conf is not None
+    return conf
+
+
+@pytest.mark.parametrize("tls", [False, True], ids=["tcp", "tls"])
+def test_password_compose_services_run_a_flow_behind_the_barrier(flow: Flow, tmp_path: Path, tls: bool) -> None:
+    """The services of ``sonoflow compose --secure`` for a password lab, as plain processes, each
+    seeing only the files compose mounts for it (the lab itself is gone, so zenohd.json5's own
+    dictionary path is dead and the router works only through the command's --cfg); the router is
+    zenohd's command applied to a session config. The planner's commands reach the robot (its
+    filtered output is recorded), and the flow records all of it."""
+    made = tmp_path / "compose" / "lab"
+    make_password_lab(flow, made, tls=tls)
+    mount = "/lab"
+    text = compose_yaml(flow, FLOW_FILE, secure="lab", mount=mount, auth="password", tls=tls)
+    import yaml
+
+    services = yaml.safe_load(text)["services"]
+    roots = {}
+    for name, spec in services.items():
+        roots[name] = tmp_path / "containers" / name
+        _stage_mounts(spec.get("volumes", []), made.parent, mount, roots[name])
+    shutil.rmtree(made)
+    scheme = "tls" if tls else "tcp"
+    endpoint = f"{scheme}/127.0.0.1:{free_loopback_port()}"
+    router_argv = [a.replace(mount + "/", f"{roots['zenoh']}/").replace(f"{scheme}/0.0.0.0:7447", endpoint)
+                   for a in services["zenoh"]["command"]]
+    router = zenoh.open(_router_from_command(router_argv))
+    rec = tmp_path / "compose.mcap"
+    procs: dict[str, subprocess.Popen[str]] = {}
+    recorder: subprocess.Popen[str] | None = None
+    try:
+        for name, spec in services.items():
+            if name == "zenoh":
+                continue
+            argv = [a.replace(f"{scheme}/zenoh:7447", endpoint).replace(mount + "/", f"{roots[name]}/")
+                    .replace("recordings/secure-rig.mcap", str(rec)) for a in spec["command"]]
+            assert not any(p.read_text().strip() in " ".join(argv)
+                           for p in roots[name].glob("*.password")), "a password on a command line"
+            procs[name] = subprocess.Popen([sonoflow_cmd()[0], *argv[1:]], cwd=REPO, stdout=subprocess.PIPE,
+                                           stderr=subprocess.STDOUT, text=True)
+        recorder = procs.pop("recorder")
+        for p in procs.values():
+            out, _ = p.communicate(timeout=120)
+            assert p.returncode == 0, out[-3000:]
+        time.sleep(0.5)
+        recorder.send_signal(signal.SIGTERM)
+        out, _ = recorder.communicate(timeout=30)
+        assert recorder.returncode == 0, out[-3000:]
+    finally:
+        for p in [*procs.values(), *([recorder] if recorder is not None else [])]:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        router.close()
+    counts = {k: len(v) for k, v in payloads_by_key(rec).items()}
+    assert counts[COMMAND_KEY] == 50
+    assert counts["secure/robot/filtered"] == 50  # the robot got every command of the planner
+    assert counts["secure/us/filtered"] == 50
+
+
+def test_compose_takes_a_password_lab_and_a_tls_one_needs_the_router_service_name(lab: Path, tls_lab: Path) -> None:
     result = run_cli("compose", FLOW_FILE, "--secure", str(lab))
+    assert result.returncode == 0, result.stderr
+    assert "#sonoflow_password_file=/lab/planner.password" in result.stdout
+    assert (lab / "planner.password").read_text().strip() not in result.stdout
+    result = run_cli("compose", FLOW_FILE, "--secure", str(tls_lab))
     assert result.returncode == 2
-    assert "compose supports certificate labs only" in result.stderr
+    assert "router.pem: not valid for zenoh" in result.stderr and "--host zenoh" in result.stderr
 
 
 # -- passwords over TLS (`certs --auth password --tls`) -------------------------------------------

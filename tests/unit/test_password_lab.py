@@ -127,3 +127,45 @@ def test_a_password_lab_with_tls_has_a_ca_and_a_router_certificate_only(rig: Flo
     assert json.loads(conf.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
     with pytest.raises(SecurityError, match="add --tls or use another directory"):
         make_password_lab(rig, tmp_path)  # a plain password lab beside a CA would be read as a TLS lab
+
+
+# -- compose (`sonoflow compose FLOW --secure DIR` with a password lab) ---------------------------
+def _services(text: str) -> dict[str, dict]:
+    import yaml
+
+    return dict(yaml.safe_load(text)["services"])
+
+
+@pytest.mark.parametrize("tls", [False, True])
+def test_compose_with_a_password_lab_gives_each_service_only_its_own_password_file(
+        rig: Flow, tmp_path: Path, tls: bool) -> None:
+    from sonoflow.compose import compose_yaml
+    from sonoflow.protocol import RECORDER_ID
+
+    make_password_lab(rig, tmp_path, tls=tls)
+    text = compose_yaml(rig, "tests/flows/secure-rig.yaml", secure="lab", auth="password", tls=tls)
+    services = _services(text)
+    scheme, ca = ("tls", ["./lab/ca.pem:/lab/ca.pem:ro"]) if tls else ("tcp", [])
+    for service, identity in {"recorder": RECORDER_ID, **{op: op for op in rig.operators}}.items():
+        spec = services[service]
+        own = f"./lab/{identity}.password:/lab/{identity}.password:ro"
+        assert [v for v in spec["volumes"] if v.startswith("./lab/")] == [*ca, own]
+        endpoint = spec["command"][spec["command"].index("--connect") + 1]
+        assert endpoint.startswith(f"{scheme}/zenoh:7447#")
+        assert split_password_endpoint(endpoint)[1] == Path(f"/lab/{identity}.password")
+    router = services["zenoh"]
+    mounted = [v.split(":")[0].removeprefix("./lab/") for v in router["volumes"]]
+    assert mounted == ([*["ca.pem", "router.pem", "router.key"]] if tls else []) + [DICTIONARY_FILE, "zenohd.json5"]
+    assert f'transport/auth/usrpwd/dictionary_file:"/lab/{DICTIONARY_FILE}"' in router["command"]
+    assert f'listen/endpoints:["{scheme}/0.0.0.0:7447"]' in router["command"]
+    # Nothing secret in the file: no password, no CA key, no client certificate.
+    for line in (tmp_path / DICTIONARY_FILE).read_text().splitlines():
+        assert line.split(":", 1)[1] not in text
+    assert "ca.key" not in text and "planner.key" not in text
+
+
+def test_compose_without_a_lab_kind_it_knows_is_an_error(rig: Flow) -> None:
+    from sonoflow.compose import compose_yaml
+
+    with pytest.raises(ValueError, match="auth 'kerberos'"):
+        compose_yaml(rig, "tests/flows/secure-rig.yaml", secure="lab", auth="kerberos")
