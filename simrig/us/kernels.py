@@ -18,20 +18,15 @@ or an edit pays the compile.
 
 from __future__ import annotations
 
-import importlib.util
-import os
 from functools import cache
 from types import ModuleType
 
-
-@cache
-def _numba_installed() -> bool:
-    return importlib.util.find_spec("numba") is not None
+from simrig.kernels import switched_on
 
 
 def enabled() -> bool:
     """Whether the compiled kernels run (numba installed and not switched off by the environment)."""
-    return os.environ.get("SIMRIG_US_KERNELS", "numba").lower() != "numpy" and _numba_installed()
+    return switched_on("SIMRIG_US_KERNELS")
 
 
 @cache
