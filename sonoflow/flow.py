@@ -43,7 +43,7 @@ from sonoflow.errors import FlowError, MessageError
 from sonoflow.messages import Tick, msgtype_of
 from sonoflow.operator import NoConfig, Operator, Source
 from sonoflow.shm import ShmSettings, default_shm_settings
-from sonoflow.timers import Clock
+from sonoflow.timers import Clock, LateTicks
 
 __all__ = [
     "Flow",
@@ -129,6 +129,10 @@ class OperatorSpec:
     health_timeout_s: float | None = None
     """Kill (then restart per policy) a running instance whose status heartbeats (every 0.5 s)
     stopped for this long: a frozen process keeps its liveliness token. None: no such check."""
+    late_ticks: LateTicks = "catch_up"
+    """Wall time: what its timers do with ticks that came due while it could not run (frozen,
+    descheduled): ``catch_up`` fires them all with their own stamps, ``skip`` only the newest
+    (sonoflow.timers). No effect in sim time, where ticks are never late."""
 
     @property
     def reads_device(self) -> bool:
@@ -352,6 +356,7 @@ class _OperatorModel(BaseModel):
     restart: _RestartModel = _RestartModel.model_validate({})
     start_timeout_s: StrictFloat = Field(30.0, gt=0)
     health_timeout_s: StrictFloat | StrictInt | None = Field(None, gt=0)
+    late_ticks: Literal["catch_up", "skip"] = "catch_up"
 
 
 class _RecordModel(BaseModel):
@@ -918,6 +923,10 @@ def _check_operators(d: _Draft) -> None:
             _OperatorModel, raw, d.problems, ("operators", index), dict_fields=("inputs", "outputs", "restart")
         )
         if model is not None:
+            if model.late_ticks != "catch_up" and not any(
+                    (i.source or "").startswith("timer/") for i in model.inputs.values()):
+                d.problems.at(("operators", index, "late_ticks"),
+                              f"late_ticks {model.late_ticks!r} applies to timer inputs; {model.id} has none")
             d.models[index] = model
 
 
@@ -1069,6 +1078,7 @@ def _assemble(d: _Draft, record: RecordSpec | None, *, path: Path | None, text: 
             start_timeout_s=float(model.start_timeout_s),
             line=line,
             health_timeout_s=None if model.health_timeout_s is None else float(model.health_timeout_s),
+            late_ticks=model.late_ticks,
         )
     device = any(spec.reads_device for spec in operators.values())
     return Flow(
@@ -1214,6 +1224,7 @@ def _unloaded_spec(model: _OperatorModel, inputs: dict[str, InputSpec], *, line:
                               max_backoff_s=float(model.restart.max_backoff_s)),
         start_timeout_s=float(model.start_timeout_s), line=line,
         health_timeout_s=None if model.health_timeout_s is None else float(model.health_timeout_s),
+        late_ticks=model.late_ticks,
     )
 
 

@@ -554,6 +554,8 @@ class Launcher:
                 extra.append(f"waits for {st.waiting_for}")
             if st.behind_ms >= BEHIND_WARN_MS:
                 extra.append(f"behind the wall clock {st.behind_ms / 1e3:.1f} s")
+            if st.skipped_ticks:
+                extra.append(f"skipped {st.skipped_ticks} late ticks")
             rate_in, rate_out = rates.get(c.id, (0.0, 0.0))
             lines.append(
                 f"  {c.id:<14} {state:<24} in {st.received:>8} ({rate_in:7.1f}/s)"

@@ -179,7 +179,7 @@ class Node:
         self.host = host_for(spec, seed=flow.seed, log=self.log)
         self.inbox = Inbox()
         self.timers = Timers({p: i.period_ns for p, i in spec.inputs.items() if i.kind == "timer" and i.period_ns},
-                             clock=flow.clock, rate=rate)
+                             clock=flow.clock, rate=rate, late_ticks=spec.late_ticks)
         self.shm = ShmPool(flow.shm)  # one per process: a node process runs one operator
         self.publishers = {
             port: SequencedPublisher(session, out.key, out.msgtype, instance=instance,
@@ -261,6 +261,7 @@ class Node:
             missed=self._transport_missed(),
             dropped_by_key={q.key: q.dropped for q in self.inbox.ports.values() if q.dropped},
             undecodable=self.undecodable, waiting_for=self.waiting_for, error=error, behind_ms=round(self.behind_ms, 1),
+            skipped_ticks=self.timers.skipped_total,
             shm=self.shm.stats.as_dict(), fields=self.host.status_fields(),
         )
         self._status_pub.put(status.encode())
@@ -476,6 +477,7 @@ class Node:
                 self.host.ctx.finish()
                 break
             if self.timers.periods_ns:
+                self.timers.skip_late(time.time_ns())  # late_ticks: skip; skipped ticks are not behind
                 oldest_ns = min(self.timers.next_stamp_ns(p) for p in self.timers.periods_ns)
                 self.behind_ms = max(self.behind_ms, (time.time_ns() - oldest_ns) / 1e6)
             for port, msg in self.timers.due():
@@ -484,6 +486,11 @@ class Node:
                 if self.host.finished:
                     break
             watermark_ns = time.time_ns() - LATENESS_NS
+            # Data that came before the watermark's instant goes into the merge before the watermark
+            # lets ticks past it: a robot behind the wall clock otherwise stepped a batch of ticks
+            # without the commands waiting in its inbox, held, then refused them as stale.
+            for port, payload, raw_att, _ in self.inbox.take(0.0):
+                self._on_raw(port, payload, raw_att)
             for port in data_ports:
                 self._publish(self.host.advance(port, watermark_ns))
             for port in self.timers.periods_ns:

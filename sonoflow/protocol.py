@@ -114,6 +114,8 @@ class Status:
     """Wall time: the most its timer ticks ran behind the wall clock. A simulated robot slower than
     real time falls ever further behind; its stale and retract checks count in its own ticks, so
     a frozen commander then shows late or not at all (sonoflow/faults/operator_stop.py)."""
+    skipped_ticks: int = 0
+    """Wall time, ``late_ticks: skip``: timer ticks it dropped because a newer one was due too."""
 
     @property
     def dropped(self) -> int:
