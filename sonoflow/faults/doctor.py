@@ -19,6 +19,7 @@ SCENARIOS = {
     "operator-kill": "sonoflow.faults.operator_kill",
     "recorder-kill": "sonoflow.faults.recorder_kill",
     "operator-stop": "sonoflow.faults.operator_stop",
+    "commander-kill": "sonoflow.faults.commander_kill",
     "router-kill": "sonoflow.faults.router_kill",
     "load": "sonoflow.faults.load",
 }
@@ -65,16 +66,19 @@ def render(results: list[ScenarioResult], *, cpu: str, profile: str, seconds: di
 
 
 def main(profile: str, only: str | None, out: IO[str] = sys.stdout) -> int:
-    """Run the scenarios (or one); 0 when every scenario behaved, 1 when one did not, 2 for a bad name."""
+    """Run the scenarios (or those named in ``only``, comma-separated); 0 when every scenario
+    behaved, 1 when one did not, 2 for a bad name."""
     from sonoflow.errors import SonoflowError
     from sonoflow.procfs import cpu_model
 
     scenarios = available()
-    if only is not None and only not in scenarios:
+    names = [n.strip() for n in only.split(",") if n.strip()] if only is not None else list(scenarios)
+    unknown = [n for n in names if n not in scenarios]
+    if unknown or not names:
         known = ", ".join(scenarios) or "none"
-        print(f"sonoflow doctor: no scenario {only!r} (known: {known})", file=sys.stderr)
+        print(f"sonoflow doctor: no scenario {(unknown or [only or ''])[0]!r} (known: {known})", file=sys.stderr)
         return 2
-    chosen = {only: scenarios[only]} if only else scenarios
+    chosen = {n: scenarios[n] for n in names}
     results: list[ScenarioResult] = []
     seconds: dict[str, float] = {}
     for name, run in chosen.items():

@@ -2,12 +2,13 @@
 commands) with the force still inside the safe band, and track again on SIGCONT; in sim time the
 flow must wait and say for whom; with a health timeout the frozen operator is restarted.
 
-Wall flow: the sweep planner (100 Hz commands, 8 N) drives the simulated robot. Once in contact,
-after a seeded random number of commands, the planner gets SIGSTOP. The robot's next ``hold``
-status is stamped in the same clock as the planner's last command, so the hold comes ``hold stamp
-- last command stamp`` after it. The force is read from the robot's wrench while it holds; SIGCONT
-follows after a few held wrench samples (well before the 1 s retract timer), and the robot's
-``track`` status is the resumption.
+Wall flow: the sweep planner (100 Hz commands, 8 N, ``late_ticks: skip``) drives the simulated
+robot, everything recorded. After a seeded random number of commands the planner gets SIGSTOP for
+STOP_S. Everything is read afterwards from the recording, in stamps (wall-clock ns, the clock of
+the robot's safety rules), so a robot slower than real time still shows when, in its own time, it
+held: the hold comes ``hold stamp - last command stamp`` after the planner's last command; the
+force while held is the robot's wrench from the hold to its ``track`` event, which follows the
+planner's first command after SIGCONT (sonoflow.faults.robot_trace).
 
 Sim flow: the same two operators in sim time: with the planner stopped, the robot's status says
 ``waiting_for``, naming the planner's key; on SIGCONT it runs on.
@@ -31,27 +32,50 @@ from typing import Any
 import numpy as np
 
 from sonoflow.faults import ScenarioResult
-from sonoflow.faults.rig import RunningFlow, ScenarioError, percentile, process_state, running_flow, wait_for
+from sonoflow.faults.rig import RunningFlow, ScenarioError, process_state, running_flow, wait_for
+from sonoflow.faults.robot_trace import FORCE_BAND_N as FORCE_BAND_N  # router_kill reads it here
+from sonoflow.faults.robot_trace import (
+    HoldReading,
+    RobotTrace,
+    check_hold,
+    command_gaps,
+    hold_figures,
+    per_fault_text,
+    read_hold,
+    read_trace,
+    seen,
+)
 
 NAME = "operator-stop"
 STOPS = {"quick": 2, "full": 10}
-HOLD_TARGET_MS = 100.0
-FORCE_BAND_N = (2.0, 15.0)
-STOP_S = 3.0
-"""How long each SIGSTOP lasts (wall time). After SIGCONT the planner's wall timer catches up: the
-commands of the missed ticks come late, stamped inside the stop. A robot whose ticks run more than
-the stop behind the wall clock gets them before its ticks reach those stamps and sees no gap at
-all, so the stop must outlast the robot's lag (seconds on a loaded 2-core machine) to be seen."""
+STOP_S = 0.5
+"""How long each SIGSTOP lasts (wall time): well past the 80 ms stale limit, under the robot's 1 s
+retract timer, so the robot must hold and then track again. With ``late_ticks: skip`` the planner
+sends nothing stamped inside the stop, so the robot sees the silence in its own stamps however far
+it runs behind the wall clock (with ``catch_up`` the commands of the missed ticks came at SIGCONT,
+stamped inside the stop, and a robot running behind saw no gap: all 10 stops were hidden)."""
 STALE_AFTER_MS = 80.0
 CATCH_UP_S = 240.0
+START_S = 120.0
+"""From the flow's start to the planner's first command (every operator's setup, the robot's the slowest)."""
 SEED = 15
 HEALTH_TIMEOUT_S = 1.5
 PHYSICS_HZ = 1000
 TICK_HZ = 100
-WALL_RETRACT_AFTER_MS = 600_000
-"""The robot's physics runs below real time on a loaded small machine, so in a wall flow its ticks
-fall seconds behind the commands; any stop would then outlast the 1 s retract timer in the robot's
-stamps. The retract is not what this scenario checks (the router scenario's is), so it is put off."""
+FIRST_FAULT_AFTER = 100
+"""Commands before the first fault: the robot (in its stamps) touches the skin ~0.2 s after the
+start and ramps to 8 N at 40 N/s, so at 1 s it presses steadily."""
+FAULT_SPACING = (20, 80)
+"""Seeded random number of commands between one fault's end and the next (0.2-0.8 s): the robot's
+stamps are what the scenario waits for, at well under real time here, so they are kept few."""
+SETTLE_MS = 1200.0
+"""Stamps the robot must pass after the last fault before the flow is stopped: its hold, its
+track again (or retract after 1 s) and the force between them are then in the recording."""
+ROBOT_COMMAND_QUEUE = 65536
+"""The robot's command input queue in the wall flows (the default is 256). The robot's wall loop
+fires all its due ticks before it takes new input; a robot seconds behind real time stays in that
+loop longer than 256 commands (2.56 s at 100 Hz) take to arrive, and dropped the oldest: 389 in a
+40 s run, and then held and retracted on the hole. Kept whole, the commands reach it in order."""
 
 RIG_FLOW = """\
 flow: {name}
@@ -62,12 +86,45 @@ operators:
     use: simrig.ops.sweep_planner:SweepPlanner
     config: {{speed_mm_s: 3, force_n: 8.0}}
     inputs: {{tick: timer/hz/100}}
+    late_ticks: skip
   - id: robot
     use: simrig.ops.robot_rig:RobotRig
     config: {{physics_hz: {physics_hz}, tissue: ideal, force_sensor: ideal, retract_after_ms: {retract_ms}}}
     inputs: {{command: planner/command, tick: timer/hz/{tick_hz}}}
     start_timeout_s: 60
 """
+
+WALL_RIG_FLOW = """\
+flow: {name}
+seed: 3
+clock: wall
+operators:
+  - id: planner
+    use: simrig.ops.sweep_planner:SweepPlanner
+    config: {{speed_mm_s: 3, force_n: 8.0}}
+    inputs: {{tick: timer/hz/100}}
+    late_ticks: skip
+{planner_extra}  - id: robot
+    use: simrig.ops.robot_rig:RobotRig
+    config: {{physics_hz: {physics_hz}, tissue: ideal, force_sensor: ideal}}
+    inputs: {{command: {{source: planner/command, queue_size: {queue}}}, tick: timer/hz/{tick_hz}}}
+    start_timeout_s: 60
+{extra}record:
+  path: "recordings/{{flow}}-{{seed}}.mcap"
+  keys: [planner/command, robot/status, robot/wrench]
+"""
+"""The wall flows of the robot-in-the-loop scenarios: RIG_FLOW's planner and robot, the robot with its
+default safety timers (80 ms stale, 1 s retract) and a command queue that keeps every command. The
+scenarios record (``--record`` into their private directory) only the keys they read: the
+recorder's CPU is the robot's on a small machine."""
+
+
+def wall_rig_flow(name: str, *, planner_extra: str = "", extra: str = "") -> str:
+    """WALL_RIG_FLOW for ``name``; ``planner_extra``: more lines of the planner's entry (a restart
+    policy), ``extra``: more operators."""
+    return WALL_RIG_FLOW.format(name=name, planner_extra=planner_extra, extra=extra, physics_hz=PHYSICS_HZ,
+                                tick_hz=TICK_HZ, queue=ROBOT_COMMAND_QUEUE)
+
 
 HEALTH_FLOW = """\
 flow: {name}
@@ -168,71 +225,75 @@ def _watch(flow: RunningFlow) -> _RigWatch:
     return watch
 
 
-def run(profile: str = "quick") -> ScenarioResult:
+PARTS = ("wall", "sim", "health")
+
+
+def run(profile: str = "quick", parts: tuple[str, ...] = PARTS) -> ScenarioResult:
+    """The scenario; ``parts`` picks some of its three flows (the tests run them apart, each short)."""
     stops = STOPS[profile]
-    result = ScenarioResult(
-        scenario=NAME,
-        injected=f"SIGSTOP of the planner commanding the robot in a wall flow, {stops} times for "
-                 f"{STOP_S:g} s each; once in a sim flow; one filter left stopped under "
-                 f"health_timeout_s {HEALTH_TIMEOUT_S:g}",
-        reaction="",
-    )
+    injected = {
+        "wall": f"SIGSTOP of the planner commanding the robot (late_ticks: skip) in a recorded wall flow, "
+                f"{stops} times for {STOP_S:g} s each",
+        "sim": "once in a sim flow",
+        "health": f"one filter left stopped under health_timeout_s {HEALTH_TIMEOUT_S:g}",
+    }
+    result = ScenarioResult(scenario=NAME, injected="; ".join(injected[p] for p in parts), reaction="")
+    reactions = []
     with tempfile.TemporaryDirectory(prefix="sonoflow-faults-") as tmp:
         workdir = Path(tmp)
-        wall = _wall(workdir, stops, result.problems)
-        sim = _sim(workdir, result.problems)
-        health = _health(workdir, result.problems)
-    holds_ms, resume_ms, force_range = wall["holds_ms"], wall["resume_ms"], wall["force"]
-    worst_hold = max(holds_ms, default=float("nan"))
-    lo, hi = force_range
-    band_ok = FORCE_BAND_N[0] <= lo and hi <= FORCE_BAND_N[1]
-    result.figures = {
-        "wall stops held / seen / hidden by robot lag": f"{len(holds_ms)} / {stops - wall['hidden']} / "
-                                                         f"{wall['hidden']}",
-        "last command→hold median (ms of stamps)": round(percentile(holds_ms, 0.5), 1),
-        "last command→hold max (ms of stamps)": round(worst_hold, 1),
-        "force while held (N)": f"{lo:.1f}-{hi:.1f}",
-        "SIGCONT→track max (ms of stamps, <0: before)": round(max(resume_ms, default=float("nan")), 1),
-        "robot behind the wall clock, most (s)": round(wall["lag_s"], 2),
-        "sim: waiting_for": sim or "(not seen)",
-        "health: SIGSTOP→restarted (s)": round(health, 2) if health is not None else "(not restarted)",
-        f"target hold ≤ {HOLD_TARGET_MS:g} ms": (
-            "not measured (no stop seen)" if not holds_ms
-            else f"{'pass' if worst_hold <= HOLD_TARGET_MS else 'FAIL'} (max {worst_hold:.1f} ms)"),
-        f"target force {FORCE_BAND_N[0]:g}-{FORCE_BAND_N[1]:g} N": (
-            "not measured (no hold)" if not holds_ms else f"{'pass' if band_ok else 'FAIL'} ({lo:.1f}-{hi:.1f} N)"),
-    }
+        if "wall" in parts:
+            wall = _wall(workdir, stops, result.problems)
+            readings: list[HoldReading] = wall["readings"]
+            held = [r for r in readings if seen(r) and r.hold_ns is not None]
+            n_seen = sum(seen(r) for r in readings)
+            result.figures.update({
+                "wall stops held / robot tracking at the stop / made": f"{len(held)} / {n_seen} / {len(readings)}",
+                "per stop": per_fault_text(readings),
+                **hold_figures(readings),
+                "planner's next command→track, max (ms of stamps)": round(
+                    max((r.back_ms for r in held), default=float("nan")), 1),
+                "other command silences > 80 ms (the planner's own)": wall["other_holds"],
+                "planner ticks skipped (late)": wall["skipped"],
+                "robot commands dropped": wall["dropped"],
+                "robot behind the wall clock, most (s)": round(wall["lag_s"], 2),
+            })
+            reactions.append(f"wall: the robot held at {len(held)} of the {n_seen} stops it was tracking at "
+                             f"(in stamps after the planner's last command) and tracked again after each")
+        if "sim" in parts:
+            sim = _sim(workdir, result.problems)
+            result.figures["sim: waiting_for"] = sim or "(not seen)"
+            reactions.append(f"sim: the robot {'said it waits for ' + sim if sim else 'did not say what it waits for'}")
+        if "health" in parts:
+            health = _health(workdir, result.problems)
+            result.figures["health: SIGSTOP→restarted (s)"] = (
+                round(health, 2) if health is not None else "(not restarted)")
+            did = "restarted the frozen filter" if health is not None else "did NOT restart it"
+            reactions.append(f"health timeout: {did}")
     result.ok = not result.problems
-    result.reaction = (
-        f"wall: the robot held at {len(holds_ms)} of the {stops - wall['hidden']} stops it could see "
-        f"({wall['hidden']} hidden: it ran more than the stop behind the wall clock) and tracked again "
-        f"after {len(resume_ms)}; "
-        f"sim: the robot {'said it waits for ' + sim if sim else 'did not say what it waits for'}; "
-        f"health timeout: {'restarted the frozen filter' if health is not None else 'did NOT restart it'}"
-    )
+    result.reaction = "; ".join(reactions)
     return result
 
 
 def _wall(workdir: Path, stops: int, problems: list[str]) -> dict[str, Any]:
-    """Stop the planner of a wall flow for STOP_S, ``stops`` times; then read, in the flow's stamps
-    (wall-clock ns, the clock of the robot's safety rules), when the robot held and tracked again.
-    The robot may run behind the wall clock (its physics is slow on a small machine): the stops do
-    not wait for it, the reading does, until its stamps have passed the last SIGCONT."""
+    """Stop the planner of a recorded wall flow for STOP_S, ``stops`` times; then read, in the
+    recording's stamps, when the robot held and tracked again. The robot may run behind the wall
+    clock (its physics is slow on a small machine): the stops do not wait for it, the flow's stop
+    does, until the robot's stamps have passed the last SIGCONT by SETTLE_MS."""
     rng = np.random.default_rng(SEED)
     name = f"faultstop{os.getpid()}"
     windows: list[tuple[int, int]] = []
-    text = RIG_FLOW.format(name=name, clock="wall", physics_hz=PHYSICS_HZ, tick_hz=TICK_HZ,
-                           retract_ms=WALL_RETRACT_AFTER_MS)
+    rec = workdir / f"{name}.mcap"
     pause = threading.Event()  # never set: its timed wait is the length of the injected freeze
-    with running_flow(workdir, name, text, "--no-record", "--grace", "1") as flow:
+    with running_flow(workdir, name, wall_rig_flow(name), "--record", str(rec), "--grace", "1") as flow:
         watch = _watch(flow)
-        if not watch.wait(lambda: sum(1 for _, _, f in watch.forces if f >= FORCE_BAND_N[0]) >= 20, 120):
-            raise ScenarioError(f"the robot never pressed the skin: {flow.log()[-2000:]}")
+        if not watch.wait(lambda: watch.commands > 0, START_S):
+            raise ScenarioError(f"the planner sent no command: {flow.log()[-2000:]}")
         pid = flow.pid_of("planner")
         if pid is None:
             raise ScenarioError("no planner process")
+        target = FIRST_FAULT_AFTER
         for index in range(stops):
-            target = watch.commands + int(rng.integers(30, 120))
+            target += int(rng.integers(*FAULT_SPACING))
             if not watch.wait(lambda target=target: watch.commands >= target, 60):
                 problems.append(f"stop {index + 1}: the planner stopped commanding at {watch.commands}")
                 break
@@ -246,53 +307,57 @@ def _wall(workdir: Path, stops: int, problems: list[str]) -> dict[str, Any]:
             finally:
                 os.kill(pid, signal.SIGCONT)
             windows.append((stop_ns, time.time_ns()))
-        end_ns = (windows[-1][1] if windows else time.time_ns()) + 1_000_000_000
+            target = watch.commands  # the next stop counts from here, after the stop's silence
+        end_ns = (windows[-1][1] if windows else time.time_ns()) + round(SETTLE_MS * 1e6)
         if not watch.wait(lambda: bool(watch.forces) and watch.forces[-1][1] >= end_ns, CATCH_UP_S):
             problems.append(f"the robot's stamps did not pass the last SIGCONT within {CATCH_UP_S:g} s")
         flow.stop()
-    return _read_wall(watch, windows, problems)
+        skipped = _skipped_ticks(flow.log(), "planner")  # the launcher's last board
+    trace = read_trace(rec, name)
+    read = _read_stops(trace, windows, problems)
+    read.update(lag_s=watch.lag_s, skipped=skipped, dropped=_dropped(rec, name))
+    return read
 
 
-def _read_wall(watch: _RigWatch, windows: list[tuple[int, int]], problems: list[str]) -> dict[str, Any]:
-    """Per stop: the first hold after the last command, the first track after the hold, the force between."""
-    holds_ms: list[float] = []
-    resume_ms: list[float] = []
-    held: list[float] = []
-    with watch.cond:
-        modes, forces, commands = list(watch.modes), list(watch.forces), sorted(watch.command_stamps)
-    hidden = 0
-    for index, (stop_ns, cont_ns) in enumerate(windows):
-        # When the robot's ticks passed the stale limit after the stop: after SIGCONT, the late
-        # commands of the missed ticks reach it first and it never sees the gap (see STOP_S).
-        due_ns = stop_ns + round(2 * STALE_AFTER_MS * 1e6)
-        reached = next((arrival for arrival, s, _ in forces if s >= due_ns), None)
-        if reached is None or reached >= cont_ns:
-            hidden += 1
-            continue
-        # The planner's last command before it froze; after SIGCONT its timer catches up, and the
-        # commands of the missed ticks come late with stamps inside the window.
-        last_ns = max((s for s in commands if s <= stop_ns), default=stop_ns)
-        in_effect = [m for _, s, m, _ in modes if s <= last_ns]
-        if in_effect and in_effect[-1] != "track":
-            hidden += 1  # already holding (or idle) when the planner froze: nothing new to see
-            continue
-        hold_ns = next((s for _, s, m, _ in modes if m == "hold" and s >= last_ns), None)
-        if hold_ns is None or hold_ns > cont_ns + 1_000_000_000:
-            problems.append(f"stop {index + 1}: the robot did not hold while the planner was stopped")
-            continue
-        holds_ms.append((hold_ns - last_ns) / 1e6)
-        back_ns = next((s for _, s, m, _ in modes if m == "track" and s > hold_ns), None)
-        if back_ns is None:
-            problems.append(f"stop {index + 1}: the robot did not track again after SIGCONT")
-            continue
-        resume_ms.append((back_ns - cont_ns) / 1e6)
-        held += [f for _, s, f in forces if hold_ns <= s < back_ns]
-        if any(m == "retract" and last_ns <= s <= back_ns for _, s, m, _ in modes):
-            problems.append(f"stop {index + 1}: the robot retracted while the planner was stopped")
-    if holds_ms and not held:
-        problems.append("no wrench sample while the robot held")
-    return {"holds_ms": holds_ms, "resume_ms": resume_ms, "lag_s": watch.lag_s, "hidden": hidden,
-            "force": (min(held, default=float("nan")), max(held, default=float("nan")))}
+def _read_stops(trace: RobotTrace, windows: list[tuple[int, int]], problems: list[str]) -> dict[str, Any]:
+    """Per stop: the hold after the planner's last command, the force while held, tracking again.
+    The hold's delay is measured where the robot was tracking and pressing then; already held by a
+    silence of the planner's own just before, the stop must extend that hold."""
+    stale_ns = round(STALE_AFTER_MS * 1e6)
+    readings = []
+    for index, (stop_ns, _cont_ns) in enumerate(windows):
+        reading = read_hold(trace, stop_ns)
+        readings.append(reading)
+        if reading.last_command_ns is None:
+            problems.append(f"stop {index + 1}: no planner command before it in the recording")
+        elif reading.mode_before in ("track", "hold"):
+            check_hold(reading, f"stop {index + 1}", problems, retract_ok=False)
+    if windows and not any(seen(r) for r in readings):
+        problems.append("the robot was tracking at none of the stops")
+    spans = [(r.last_command_ns or s, r.next_command_ns or c) for r, (s, c) in zip(readings, windows, strict=True)]
+    gaps = command_gaps(trace, stale_ns, skip=spans)
+    return {"readings": readings, "other_holds": f"{len(gaps)} (longest silence "
+                                                   f"{max((g for _, g in gaps), default=0) / 1e6:.0f} ms)"}
+
+
+def _skipped_ticks(log: str, operator: str) -> int | str:
+    """The launcher board's ``skipped N late ticks`` for ``operator`` (its newest line)."""
+    import re
+
+    found = re.findall(rf"^\s*{operator}\s.*?skipped (\d+) late ticks", log, flags=re.MULTILINE)
+    return int(found[-1]) if found else 0
+
+
+def _dropped(rec: Path, namespace: str) -> int | str:
+    """Commands the robot's input queue dropped (the recording's ``sonoflow.dropped`` metadata)."""
+    from sonoflow.errors import SonoflowError
+    from sonoflow.mcapio import read_recording
+
+    try:
+        dropped = read_recording(rec).metadata.get("sonoflow.dropped", {})
+    except (OSError, SonoflowError) as exc:
+        return f"(unreadable: {exc})"
+    return sum(int(v) for k, v in dropped.items() if k.startswith("robot:"))  # "operator:key" -> count
 
 
 def _sim(workdir: Path, problems: list[str]) -> str:

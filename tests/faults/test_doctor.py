@@ -31,3 +31,12 @@ def test_the_doctor_subcommand_parses_profile_and_only() -> None:
     args = build_parser().parse_args(["doctor", "--profile", "full", "--only", "operator-kill"])
     assert (args.profile, args.only) == ("full", "operator-kill")
     assert build_parser().parse_args(["doctor"]).profile == "quick"
+
+
+def test_only_takes_several_names_and_names_the_unknown_one(capsys: object) -> None:
+    assert "commander-kill" in doctor.available()
+    out = io.StringIO()
+    assert doctor.main("quick", "operator-stop,no-such", out=out) == 2
+    err = capsys.readouterr().err  # type: ignore[attr-defined]
+    assert "no scenario 'no-such'" in err and "commander-kill" in err
+    assert out.getvalue() == ""
