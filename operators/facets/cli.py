@@ -30,6 +30,8 @@ def cmd_dataset_facets(args: argparse.Namespace) -> int:
 
 
 def cmd_train_facets(args: argparse.Namespace) -> int:
+    if args.task == "heatmap":
+        return cmd_train_facets_heatmap(args)
     from dataclasses import replace
 
     from operators.facets.dataset import FacetDatasetError
@@ -51,14 +53,39 @@ def cmd_train_facets(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_facets_heatmap(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from operators.facets.dataset import FacetDatasetError
+    from operators.facets.heatmap import HeatmapTrainConfig, quick_heatmap_config, train_heatmap_and_save
+
+    try:
+        cfg = quick_heatmap_config(args.seed) if args.quick else HeatmapTrainConfig(seed=args.seed)
+        overrides = {k: v for k, v in (("epochs", args.epochs), ("threads", args.threads), ("width", args.width),
+                                       ("stride", args.stride)) if v is not None}
+        cfg = replace(cfg, **overrides)
+        meta = train_heatmap_and_save(Path(args.data), Path(args.out), cfg,
+                                      progress=lambda line: print(line, flush=True))
+    except FacetDatasetError as exc:
+        print(f"error: {exc}")
+        return 2
+    m = meta["metrics"]
+    print(f"wrote {args.out} ({meta['bytes'] / 1e6:.2f} MB) and its JSON; best epoch {meta['best_epoch']}: "
+          f"validation in-plane error {m['val_mean_mm']:.2f} mm (median {m['val_median_mm']:.2f}, within 5 mm "
+          f"{m['val_within_5mm']:.2f}); {meta['wall_s']:.0f} s")
+    return 0
+
+
 def cmd_evaluate_facets(args: argparse.Namespace) -> int:
     from operators.facets.dataset import FacetDatasetError
-    from operators.facets.evaluate import evaluate, markdown, write_csv
+    from operators.facets.evaluate import evaluate, markdown, write_csv, write_localisation_csv
+    from operators.facets.heatmap import HeatmapModelError
     from operators.facets.train import FacetModelError
 
     try:
-        report = evaluate(Path(args.data), Path(args.weights), split=args.split, threads=args.threads)
-    except (FacetDatasetError, FacetModelError, ValueError) as exc:
+        report = evaluate(Path(args.data), Path(args.weights), split=args.split, threads=args.threads,
+                          heatmap_weights=Path(args.heatmap_weights) if args.heatmap_weights else None)
+    except (FacetDatasetError, FacetModelError, HeatmapModelError, ValueError) as exc:
         print(f"error: {exc}")
         return 2
     text = markdown(report, command="sonoflow " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["evaluate"] else "")
@@ -66,8 +93,29 @@ def cmd_evaluate_facets(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "facets.md").write_text(text)
     write_csv(out / "facets.csv", report["results"])
+    if report.get("localisation"):
+        write_localisation_csv(out / "facets_localisation.csv", report["localisation"])
     print(text)
     print(f"wrote {out / 'facets.md'} and {out / 'facets.csv'}")
+    return 0
+
+
+def cmd_evaluate_facets_bone_real(args: argparse.Namespace) -> int:
+    from operators.facets.real import figure, real_bone_maps, report_rows
+
+    try:
+        maps = real_bone_maps(args.data, frames=tuple(args.frames))
+    except (FileNotFoundError, IndexError, ValueError) as exc:
+        print(f"error: {exc}")
+        return 2
+    print("| sequence | frame | method | top pixels | shadow ratio | echo ratio | median depth (mm) | largest part "
+          "share | its width (mm) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in report_rows(maps):
+        print(f"| {r['sequence']} | {r['frame']} | {r['method']} | {r['pixels']:.0f} | {r['shadow_ratio']:.2f} | "
+              f"{r['echo_ratio']:.2f} | {r['top_depth_mm']:.1f} | {r['largest_share']:.2f} | "
+              f"{r['largest_width_mm']:.1f} |")
+    print(f"wrote {figure(maps, args.out)}")
     return 0
 
 
@@ -86,13 +134,21 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     d.add_argument("--jobs", type=int, default=1, help="worker processes, one subject each (default 1)")
     d.set_defaults(func=cmd_dataset_facets)
 
-    t = groups["train"].add_parser("facets", help="train the facet frame classifier (seed ch. 6.2.8)")
+    t = groups["train"].add_parser("facets", help="train the facet frame classifier or (--task heatmap) the joint "
+                                                   "localiser (seed ch. 6.2.8)")
+    t.add_argument("--task", choices=["frame", "heatmap"], default="frame",
+                   help="frame: the facet / no facet classifier (default); heatmap: the U-Net that finds the joint "
+                        "in a facet frame (image, bone probability, depth gradient in)")
     t.add_argument("--data", required=True, help="directory from `sonoflow dataset facets`")
     t.add_argument("--out", required=True, help="WEIGHTS.pt (metadata beside it as WEIGHTS.json)")
     t.add_argument("--quick", action="store_true",
-                   help="the small CNN for 6 epochs at lr 0.002 (about a minute on one core)")
+                   help="frame: the small CNN for 6 epochs at lr 0.002 (about a minute on one core); heatmap: width 8, "
+                        "4 epochs on every second facet frame")
     t.add_argument("--arch", choices=["resnet18", "small"], default=None, help="default resnet18 (quick: small)")
-    t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 6)")
+    t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 6); heatmap 12 (quick: 4)")
+    t.add_argument("--width", type=int, default=None, help="heatmap: U-Net channels at full resolution (default 16)")
+    t.add_argument("--stride", type=int, default=None,
+                   help="heatmap: train on every STRIDE-th facet frame (default 1, quick 2)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 1)")
     t.set_defaults(func=cmd_train_facets)
@@ -100,7 +156,16 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     e = groups["evaluate"].add_parser("facets", help="facet plane identification on held-out subjects (seed 6.3.3)")
     e.add_argument("--data", required=True, help="directory from `sonoflow dataset facets`")
     e.add_argument("--weights", required=True, help="WEIGHTS.pt from `sonoflow train facets`")
+    e.add_argument("--heatmap-weights", default=None,
+                   help="WEIGHTS.pt from `sonoflow train facets --task heatmap`: adds the joint localisation rows")
     e.add_argument("--split", default="test", choices=["test", "val", "train"])
     e.add_argument("--out", default="results/facets", help="directory for facets.md and facets.csv")
     e.add_argument("--threads", type=int, default=1)
     e.set_defaults(func=cmd_evaluate_facets)
+
+    r = groups["evaluate"].add_parser(
+        "facets-bone-real", help="the bone probability map on the real in-vivo frames of shared/data/real_us (figure)")
+    r.add_argument("--data", default=None, help="folder of the PLUS sequences (default ../shared/data/real_us)")
+    r.add_argument("--frames", type=int, nargs="+", default=[0], help="frame numbers of each sequence (default 0)")
+    r.add_argument("--out", default="docs/figures/facets_real_bone_probability.png", help="PNG to write")
+    r.set_defaults(func=cmd_evaluate_facets_bone_real)
