@@ -10,9 +10,14 @@ streams: a 1 MiB chunk then spans seconds.
 * loss window: after every write we note the file size the OS has; afterwards the chunk
   index tells which chunks were complete on disk at that moment. The window is the log-time
   span of messages a SIGKILL right then would lose (newest written - oldest not on disk);
-  we report the worst case and the mean over all writes.
+  we report the worst case and the mean over all writes. With the side journal
+  (``mcapio.Journal``, what the recorder writes in its Zenoh callback) every message is in the
+  OS once its write returns, so the window is 0 by construction; its cost is the extra write.
 
-Run: ``python benchmarks/bench_mcap_writer.py [--seconds 10] [--repeats 2]``.
+Rows: our writer at the default chunk age and at each ``--ages-ms``, our writer plus the journal
+(as the recorder runs it), and the plain mcap Writer as the baseline.
+
+Run: ``python benchmarks/bench_mcap_writer.py [--seconds 10] [--repeats 3] [--ages-ms 25]``.
 """
 
 from __future__ import annotations
@@ -23,13 +28,15 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from sonoflow.mcapio import DEFAULT_CHUNK_SIZE, DEFAULT_MAX_CHUNK_AGE_NS, RecordingWriter
+from sonoflow.mcapio import DEFAULT_CHUNK_SIZE, DEFAULT_MAX_CHUNK_AGE_NS, Journal, RecordingWriter
+from sonoflow.procfs import cpu_model
 
 IMAGE_KEY, POSE_KEY = "rig/probe/image", "rig/robot/pose"
 IMAGE_TYPE, POSE_TYPE = "sensor_msgs/msg/Image", "geometry_msgs/msg/Pose"
@@ -61,16 +68,30 @@ def make_events(seconds: float, *, images: bool = True) -> list[Event]:
     return events
 
 
-def ours(path: Path) -> Iterator[Sink]:
-    writer = RecordingWriter(path)
+def ours(path: Path, *, max_chunk_age_ns: int = DEFAULT_MAX_CHUNK_AGE_NS, journal: bool = False) -> Iterator[Sink]:
+    writer = RecordingWriter(path, max_chunk_age_ns=max_chunk_age_ns)
     writer.add_channel(IMAGE_KEY, IMAGE_TYPE, IMAGE_DEF)
     writer.add_channel(POSE_KEY, POSE_TYPE, POSE_DEF)
+    side = Journal(path) if journal else None
+    types = {IMAGE_KEY: (IMAGE_TYPE, IMAGE_DEF), POSE_KEY: (POSE_TYPE, POSE_DEF)}
+    saved = 0
 
     def sink(key: str, payload: bytes, log_time_ns: int, sequence: int) -> None:
+        nonlocal saved
+        if side is not None:  # as sonoflow/recorder.py: the journal first, the chunk after
+            msgtype, definition = types[key]
+            side.write(key, msgtype, lambda _: definition, payload, log_time_ns=log_time_ns,
+                       publish_time_ns=log_time_ns, sequence=sequence)
+        chunks = writer.chunks_written
         writer.write(key, payload, log_time_ns=log_time_ns, publish_time_ns=log_time_ns, sequence=sequence)
+        saved += 1
+        if side is not None and writer.chunks_written != chunks:
+            side.caught_up(saved)
 
     yield sink
     writer.close()
+    if side is not None:
+        side.discard()
 
 
 def plain(path: Path) -> Iterator[Sink]:
@@ -88,14 +109,15 @@ def plain(path: Path) -> Iterator[Sink]:
     writer.finish()
 
 
-def throughput(factory: Callable[[Path], Iterator[Sink]], path: Path, events: list[Event]) -> float:
-    start = time.perf_counter()
+def throughput(factory: Callable[[Path], Iterator[Sink]], path: Path, events: list[Event]) -> tuple[float, float]:
+    """(wall s, CPU s of this process): CPU time is what a shared box does not inflate."""
+    start, start_cpu = time.perf_counter(), time.process_time()
     steps = factory(path)
     sink = next(steps)
     for log_time_ns, key, sequence, payload in events:
         sink(key, payload, log_time_ns, sequence)
     next(steps, None)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - start_cpu
 
 
 def loss_windows_ms(
@@ -127,22 +149,31 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="simulated log time")
     parser.add_argument("--repeats", type=int, default=3, help="throughput runs per writer (best kept)")
+    parser.add_argument("--ages-ms", type=float, nargs="*", default=[25.0],
+                        help="further chunk ages to compare with the default")
     args = parser.parse_args()
     data_sets = (
         (f"{IMAGE_HZ} Hz images + {POSE_HZ} Hz poses", make_events(args.seconds)),
         (f"{POSE_HZ} Hz poses only", make_events(args.seconds, images=False)),
     )
-    ours_name = f"sonoflow RecordingWriter ({DEFAULT_CHUNK_SIZE // 1024} KiB / {DEFAULT_MAX_CHUNK_AGE_NS // 10**6} ms)"
-    writers = ((ours_name, ours), ("mcap Writer (1 MiB chunks)", plain))
+    kib, age_ms = DEFAULT_CHUNK_SIZE // 1024, DEFAULT_MAX_CHUNK_AGE_NS / 1e6
+    writers: list[tuple[str, Callable[[Path], Iterator[Sink]]]] = [(f"ours ({kib} KiB / {age_ms:g} ms)", ours)]
+    for age in args.ages_ms:
+        writers.append((f"ours ({kib} KiB / {age:g} ms)", partial(ours, max_chunk_age_ns=int(age * 1e6))))
+    writers.append((f"ours ({kib} KiB / {age_ms:g} ms) + journal", partial(ours, journal=True)))
+    writers.append(("mcap Writer (1 MiB chunks)", plain))
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_mcap_") as tmp:
         path = Path(tmp) / "out.mcap"
         for data_name, events in data_sets:
             payload_mb = sum(len(e[3]) for e in events) / 1e6
             for name, factory in writers:
-                best_s = min(throughput(factory, path, events) for _ in range(args.repeats))
+                runs = [throughput(factory, path, events) for _ in range(args.repeats)]
+                best_s, best_cpu_s = min(r[0] for r in runs), min(r[1] for r in runs)
                 file_mb = path.stat().st_size / 1e6
                 worst_ms, mean_ms, chunks = loss_windows_ms(factory, path, events)
+                if name.endswith("+ journal"):  # every message reached the OS in the journal first
+                    worst_ms = mean_ms = 0.0
                 rows.append(
                     (
                         data_name,
@@ -151,15 +182,18 @@ def main() -> None:
                         f"{file_mb:.1f}",
                         f"{payload_mb / best_s:.0f}",
                         f"{len(events) / best_s:.0f}",
+                        f"{best_cpu_s * 1e3:.0f}",
                         f"{worst_ms:.1f}",
                         f"{mean_ms:.1f}",
                     )
                 )
+    print(f"CPU: {cpu_model()}")
     print(
         f"{args.seconds:g} s of log time; images {IMAGE_SHAPE[0] * IMAGE_SHAPE[1]} B, poses {POSE_BYTES} B;"
-        " zstd; MB/s counts payload; ours includes fsync at close"
+        " zstd; MB/s counts payload; ours includes fsync at close; CPU ms: user+system time of the"
+        " whole write (best of the repeats)"
     )
-    header = ("data", "writer", "chunks", "file MB", "MB/s", "msg/s", "worst loss ms", "mean loss ms")
+    header = ("data", "writer", "chunks", "file MB", "MB/s", "msg/s", "CPU ms", "worst loss ms", "mean loss ms")
     table = [header, *rows]
     widths = [max(len(r[i]) for r in table) for i in range(len(header))]
     for row in table:

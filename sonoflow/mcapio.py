@@ -2,7 +2,10 @@
 
 The writer produces what ROS 2 tooling expects (profile ``ros2``, schema encoding
 ``ros2msg``, message encoding ``cdr``, one channel per Zenoh key) and bounds what a
-``SIGKILL`` can lose by finishing a chunk once it is ``max_chunk_age_ns`` old.
+``SIGKILL`` can lose by finishing a chunk once it is ``max_chunk_age_ns`` old. The recorder also
+keeps a side :class:`Journal` (an unchunked MCAP stream, one write per message), which
+:func:`recover` merges, so a kill loses neither the open chunk nor the writer's backlog
+(docs/recording.md).
 
 The reader is our own streaming parser of the MCAP record layout instead of the
 ``mcap`` library's readers: a recording may come from a killed recorder or from
@@ -29,17 +32,20 @@ from sonoflow.errors import RecordingError
 
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
+    "DEFAULT_JOURNAL_ROTATE_BYTES",
     "DEFAULT_MAX_CHUNK_AGE_NS",
     "MAX_CHUNK_UNCOMPRESSED_BYTES",
     "MAX_RECORD_BYTES",
     "MISSED_METADATA",
     "RECOVERED_METADATA",
+    "Journal",
     "KeyStats",
     "RecordedMessage",
     "Recording",
     "RecordingInfo",
     "RecordingWriter",
     "format_info",
+    "journal_paths",
     "read_recording",
     "recover",
     "summarize",
@@ -71,7 +77,9 @@ DEFAULT_MAX_CHUNK_AGE_NS = 50_000_000
 """A chunk is finished once its first message is this old: what a SIGKILL loses is the open chunk
 plus what the writer had not reached yet. At 100 ms the fault suite's 20 recorder kills lost up to
 176 ms (median 92) on a loaded machine, over the 100 ms a recording promises to keep; half the
-age leaves the scheduling delay room (sonoflow/faults/recorder_kill.py)."""
+age leaves the scheduling delay room (sonoflow/faults/recorder_kill.py). The worst kills since were
+the writer's backlog, not the chunk (25 ms chunks still lost 128 ms): the recorder's journal
+covers both (docs/recording.md)."""
 _DECOMPRESS_STEP_BYTES = 16 << 20  # output bound per decompression call
 _CRC_STEP_BYTES = 1 << 20
 
@@ -358,6 +366,171 @@ class RecordingWriter:
             return action()
         except OSError as exc:
             raise RecordingError(f"writing {self.path} failed: {exc}") from exc
+
+
+JOURNAL_SUFFIX = ".journal-"
+"""``REC.mcap.journal-N``: the side journals of a recording still being written (see :class:`Journal`)."""
+DEFAULT_JOURNAL_ROTATE_BYTES = 4 << 20
+"""A journal generation this big is closed at the next finished chunk, so it can go once the file has it."""
+
+
+_JOURNAL_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # _REC_HEAD then _MSG_HEAD, packed at once
+
+
+def _str(text: str) -> bytes:
+    raw = text.encode("utf-8")
+    return _U32.pack(len(raw)) + raw
+
+
+def _record(opcode: int, body: bytes) -> bytes:
+    return _REC_HEAD.pack(opcode, len(body)) + body
+
+
+class Journal:
+    """An append-only side file that a SIGKILL cannot empty: every message as it arrives.
+
+    The recording proper keeps a message in memory until its chunk is finished (and behind that,
+    the writer's queue); killed, the process loses both. The journal takes each message in one
+    ``os.write`` the moment it is received, and what reached the OS survives the process. It is an
+    unchunked MCAP stream (magic, Header, Schema, Channel and Message records, no Footer), so
+    :func:`recover` (and a stock MCAP stream reader) can read it.
+
+    Each message gets an item index (:meth:`skip` counts one that is not recorded), so the writer
+    can say how far the recording has them: :meth:`caught_up` after every finished chunk starts a
+    new generation (``REC.journal-0``, ``-1``, ...) once the current one is ``rotate_bytes`` big, and
+    deletes every generation the recording wholly holds, keeping the journal small. :meth:`discard`
+    deletes them all after a clean close. Thread-safe: the recorder writes from Zenoh's callback
+    threads and calls :meth:`caught_up` from its writer thread.
+    """
+
+    def __init__(self, recording: str | Path, *, profile: str = "ros2",
+                 rotate_bytes: int = DEFAULT_JOURNAL_ROTATE_BYTES) -> None:
+        import threading
+
+        if rotate_bytes <= 0:
+            raise RecordingError(f"rotate_bytes must be positive, got {rotate_bytes}")
+        self.recording = Path(recording)
+        self._rotate_bytes = rotate_bytes
+        self._generation_bytes = 0
+        self._profile = profile
+        self._lock = threading.Lock()
+        self._schemas: dict[str, tuple[int, str]] = {}  # msgtype -> (id, definition)
+        self._channels: dict[str, tuple[int, int]] = {}  # key -> (channel id, schema id)
+        self._generations: list[tuple[int, int]] = []  # (generation, first item index)
+        self._fd = -1
+        self._items = 0
+        self.bytes_written = 0
+        for old in journal_paths(self.recording):  # a previous recording's, at the same path
+            old.unlink()
+        self._open(0)
+
+    def _path(self, generation: int) -> Path:
+        return self.recording.with_name(f"{self.recording.name}{JOURNAL_SUFFIX}{generation}")
+
+    def _open(self, generation: int) -> None:
+        path = self._path(generation)
+        try:
+            self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        except OSError as exc:
+            raise RecordingError(f"cannot create the journal {path}: {exc.strerror}") from exc
+        self._generations.append((generation, self._items))
+        self._generation_bytes = 0
+        head = [MAGIC, _record(_OP_HEADER, _str(self._profile) + _str(_library()))]
+        for msgtype, (schema_id, definition) in self._schemas.items():
+            head.append(self._schema_record(schema_id, msgtype, definition))
+        for key, (channel_id, schema_id) in self._channels.items():
+            head.append(self._channel_record(channel_id, schema_id, key))
+        self._write(b"".join(head))
+
+    @staticmethod
+    def _schema_record(schema_id: int, msgtype: str, definition: str) -> bytes:
+        data = definition.encode("utf-8")
+        return _record(_OP_SCHEMA, _U16.pack(schema_id) + _str(msgtype) + _str("ros2msg") + _U32.pack(len(data)) + data)
+
+    @staticmethod
+    def _channel_record(channel_id: int, schema_id: int, key: str) -> bytes:
+        body = _U16.pack(channel_id) + _U16.pack(schema_id) + _str(key) + _str("cdr") + _U32.pack(0)
+        return _record(_OP_CHANNEL, body)
+
+    def _write(self, *parts: bytes) -> None:
+        """One ``writev``: the payload is not copied into a joined buffer first."""
+        size = sum(len(p) for p in parts)
+        try:
+            written = os.writev(self._fd, parts)
+            if written < size:  # a regular file takes it whole; a short write is rare
+                rest = b"".join(parts)[written:]
+                while rest:
+                    rest = rest[os.write(self._fd, rest):]
+        except OSError as exc:
+            raise RecordingError(f"writing the journal of {self.recording} failed: {exc}") from exc
+        self.bytes_written += size
+        self._generation_bytes += size
+
+    def write(self, key: str, msgtype: str, msgdef: Callable[[str], str], payload: bytes, *,
+              log_time_ns: int, publish_time_ns: int, sequence: int) -> int:
+        """Append one message (with its Schema and Channel the first time); returns its item index,
+        the count :meth:`release` is given."""
+        with self._lock:
+            head = b""
+            channel = self._channels.get(key)
+            if channel is None:
+                schema = self._schemas.get(msgtype)
+                if schema is None:
+                    schema = self._schemas[msgtype] = (len(self._schemas) + 1, msgdef(msgtype))
+                    head += self._schema_record(schema[0], msgtype, schema[1])
+                channel = self._channels[key] = (len(self._channels) + 1, schema[0])
+                head += self._channel_record(channel[0], channel[1], key)
+            record = _JOURNAL_MESSAGE_HEAD.pack(_OP_MESSAGE, _MSG_HEAD.size + len(payload), channel[0],
+                                                sequence & _U32_MASK, log_time_ns, publish_time_ns)
+            self._write(head + record, payload)
+            self._items += 1
+            return self._items
+
+    def skip(self) -> int:
+        """Count an item that is not journaled (not recorded either), keeping indexes in step."""
+        with self._lock:
+            self._items += 1
+            return self._items
+
+    def caught_up(self, saved_items: int) -> None:
+        """The recording has handed its first ``saved_items`` items to the OS: rotate if the
+        current generation is big, and delete every older generation those items cover."""
+        with self._lock:
+            if self._fd < 0:
+                raise RecordingError(f"the journal of {self.recording} is already discarded")
+            if self._generation_bytes >= self._rotate_bytes:
+                os.close(self._fd)
+                self._open(self._generations[-1][0] + 1)
+            while len(self._generations) > 1 and self._generations[1][1] <= saved_items:
+                generation, _ = self._generations.pop(0)
+                self._path(generation).unlink(missing_ok=True)
+
+    @property
+    def generations(self) -> list[Path]:
+        """The journal files alive now, oldest first."""
+        with self._lock:
+            return [self._path(g) for g, _ in self._generations]
+
+    def discard(self) -> None:
+        """After a clean close: the recording holds everything, the journal goes."""
+        with self._lock:
+            if self._fd >= 0:
+                os.close(self._fd)
+                self._fd = -1
+            for generation, _ in self._generations:
+                self._path(generation).unlink(missing_ok=True)
+            self._generations.clear()
+
+
+def journal_paths(recording: str | Path) -> list[Path]:
+    """The side journals a killed recorder left beside ``recording``, oldest first."""
+    path = Path(recording)
+    found = []
+    for candidate in path.parent.glob(f"{path.name}{JOURNAL_SUFFIX}*"):
+        number = candidate.name.removeprefix(path.name + JOURNAL_SUFFIX)
+        if number.isdigit():
+            found.append((int(number), candidate))
+    return [p for _, p in sorted(found)]
 
 
 def _library() -> str:
@@ -918,6 +1091,7 @@ def recover(src: str | Path, dst: str | Path) -> int:
             writer = Writer(out, compression=CompressionType.ZSTD)
             schema_ids: dict[int, int] = {}
             channel_ids: dict[int, int] = {}
+            seen: set[tuple[str, int, int]] = set()  # (key, log time, sequence): what the journals may repeat
             for event in scanner.events():
                 if type(event) is _Message:
                     writer.add_message(
@@ -927,6 +1101,7 @@ def recover(src: str | Path, dst: str | Path) -> int:
                         publish_time=event.publish_time_ns,
                         sequence=event.sequence,
                     )
+                    seen.add((scanner.channels[event.channel_id].topic, event.log_time_ns, event.sequence))
                     kept += 1
                 elif isinstance(event, _Header):
                     writer.start(profile=event.profile, library=_library())
@@ -945,12 +1120,18 @@ def recover(src: str | Path, dst: str | Path) -> int:
                         )
                 elif isinstance(event, _Metadata):
                     writer.add_metadata(event.name, event.data)
+            journaled = 0
+            if not scanner.complete:  # a clean close deletes them; any left belong to a killed run
+                topics = {scanner.channels[c].topic: out_id for c, out_id in channel_ids.items()}
+                for journal in journal_paths(src_path):
+                    journaled += _merge_journal(journal, writer, topics, seen)
+            kept += journaled
             writer.add_metadata(
                 RECOVERED_METADATA,
                 {
                     "source": str(src_path),
                     "source_complete": str(scanner.complete).lower(),
-                    "note": scanner.note(),
+                    "note": scanner.note() + (f"; {journaled} more messages from its journal" if journaled else ""),
                 },
             )
             writer.finish()
@@ -964,6 +1145,35 @@ def recover(src: str | Path, dst: str | Path) -> int:
         tmp.unlink(missing_ok=True)
         raise
     return kept
+
+
+def _merge_journal(path: Path, writer: Writer, topics: dict[str, int], seen: set[tuple[str, int, int]]) -> int:
+    """Add a journal's messages that the recording lacks; ``topics`` (key -> channel id in
+    ``writer``) gains the journal's new channels. A journal cut mid-record ends quietly."""
+    scanner = _Scanner(path)
+    schemas: dict[int, int] = {}  # journal schema id -> id in ``writer``, registered when a new channel needs it
+    channels: dict[int, int] = {}
+    added = 0
+    for event in scanner.events():
+        if isinstance(event, _Channel):
+            if event.topic not in topics:
+                schema = scanner.schemas.get(event.schema_id)
+                if schema is not None and schema.id not in schemas:
+                    schemas[schema.id] = writer.register_schema(name=schema.name, encoding=schema.encoding,
+                                                                data=schema.data)
+                topics[event.topic] = writer.register_channel(
+                    topic=event.topic, message_encoding=event.message_encoding,
+                    schema_id=schemas.get(event.schema_id, 0), metadata=event.metadata)
+            channels[event.id] = topics[event.topic]
+        elif type(event) is _Message:
+            ident = (scanner.channels[event.channel_id].topic, event.log_time_ns, event.sequence)
+            if ident in seen:
+                continue
+            seen.add(ident)
+            writer.add_message(channel_id=channels[event.channel_id], log_time=event.log_time_ns,
+                               data=bytes(event.data), publish_time=event.publish_time_ns, sequence=event.sequence)
+            added += 1
+    return added
 
 
 # --------------------------------------------------------------------------- summary

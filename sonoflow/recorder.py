@@ -1,9 +1,13 @@
 """The recorder process: every key of a flow into one MCAP file.
 
-Zenoh's callback only appends to an unbounded queue (never blocking Zenoh's threads, so the
-recorder keeps up with bursts); a writer thread turns samples into MCAP messages. Sequence gaps are
-counted per key and written when the file closes. End-of-stream markers are not recorded: they
-tell the recorder when every stream is complete so it can close without losing a tail.
+Zenoh's callback appends each sample to the side journal (one ``os.write``: a SIGKILL then loses
+only what had not reached the callback, not the open chunk or the writer's backlog) and to an
+unbounded queue (never blocking Zenoh's threads, so the recorder keeps up with bursts); a writer
+thread turns samples into MCAP messages and tells the journal how far the file has them
+(mcapio.Journal, docs/recording.md), which deletes what it no longer needs and is gone after a
+clean close. Sequence gaps are counted per key and written when the file closes. End-of-stream
+markers are not recorded: they tell the recorder when every stream is complete so it can close
+without losing a tail.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from typing import Any
 import zenoh
 
 from sonoflow import __version__
-from sonoflow.errors import SonoflowError
+from sonoflow.errors import RecordingError, SonoflowError
 from sonoflow.flow import Flow, load_flow
 from sonoflow.mcapio import (
     BUILD_METADATA,
@@ -31,6 +35,7 @@ from sonoflow.mcapio import (
     ENDED_METADATA,
     FLOW_METADATA,
     VERSIONS_METADATA,
+    Journal,
     RecordingWriter,
 )
 from sonoflow.messages import message_class, msgdef, stamp_ns_from_cdr
@@ -86,7 +91,7 @@ def build_metadata(flow: Flow, *, rate: str = "1") -> dict[str, dict[str, str]]:
 
 class Recorder:
     def __init__(self, flow: Flow, session: zenoh.Session, out_path: Path, *, chunk_size: int | None = None,
-                 rate: str = "1"):
+                 rate: str = "1", journal: bool = True):
         self.flow = flow
         self._acks: dict[str, tuple[int, int, int]] = {}
         """Sim time: key -> (producer instance, sequence written, messages since the last ack)."""
@@ -105,6 +110,14 @@ class Recorder:
         for name, data in build_metadata(flow, rate=rate).items():
             self.writer.add_metadata(name, data)
         self.samples: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._journal = Journal(out_path) if journal else None
+        self.journal = self._journal
+        """The journal while it works (None after a write error, or when off)."""
+        self._journal_order = threading.Lock()
+        """Journal and queue take samples in the same order, so the writer's count is the journal's."""
+        self._processed = 0
+        self._types_ok: dict[str, bool] = {}
+        self._msgdefs: dict[str, str] = {}
         self.gaps = GapCounter()
         self.ended: set[str] = set()
         self.written = 0
@@ -129,10 +142,49 @@ class Recorder:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # to_bytes is the one copy, also from a shared-memory buffer, which goes back to its
         # publisher's pool when the sample is dropped here rather than after the file write.
-        self.samples.put(
-            (str(sample.key_expr), sample.payload.to_bytes(), raw_attachment(sample), str(sample.encoding),
-             time.time_ns())
-        )
+        item = (str(sample.key_expr), sample.payload.to_bytes(), raw_attachment(sample), str(sample.encoding),
+                time.time_ns())
+        if self.journal is None:
+            self.samples.put(item)
+            return
+        with self._journal_order:
+            try:
+                self._journal_sample(*item)
+            except RecordingError as exc:  # e.g. a full disk: record on, only without the journal
+                log.error("%s; the journal is off, so a kill now loses the open chunk", exc)
+                self.journal = None
+            self.samples.put(item)
+
+    def _journal_sample(self, key: str, payload: bytes, raw_att: bytes | None, encoding: str,
+                        log_time_ns: int) -> None:
+        """Into the journal now, what :meth:`_write` will record (its filters, without its counting)."""
+        assert self.journal is not None
+        att = unpack_attachment(raw_att)
+        msgtype = msgtype_from_encoding(encoding) or self.key_types.get(key)
+        if ((att is not None and att.end_of_stream) or (self.wanted is not None and key not in self.wanted)
+                or msgtype is None or not self._type_ok(msgtype)):
+            self.journal.skip()
+            return
+        stamp_ns = stamp_ns_from_cdr(payload, msgtype)
+        self.journal.write(key, msgtype, self._msgdef, payload, log_time_ns=log_time_ns,
+                           publish_time_ns=stamp_ns if stamp_ns is not None else log_time_ns,
+                           sequence=att.sequence if att else 0)
+
+    def _type_ok(self, msgtype: str) -> bool:
+        known = self._types_ok.get(msgtype)
+        if known is None:
+            try:
+                message_class(msgtype)
+                known = True
+            except SonoflowError:
+                known = False
+            self._types_ok[msgtype] = known
+        return known
+
+    def _msgdef(self, msgtype: str) -> str:
+        if msgtype not in self._msgdefs:
+            self._msgdefs[msgtype] = msgdef(msgtype)
+        return self._msgdefs[msgtype]
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         """Keep each operator's input-queue drops: they happen after the recorder saw the message,
@@ -151,14 +203,26 @@ class Recorder:
                 item = self.samples.get(timeout=0.02)
             except queue.Empty:
                 self._send_acks(force=True)
-                self.writer.poll(time.time_ns())  # a quiet key must not keep a chunk open for long
+                # A quiet key must not keep a chunk open for long.
+                if self.writer.poll(time.time_ns()):
+                    self._caught_up()
                 continue
             if item is _STOP:
                 self._send_acks(force=True)
                 return
+            chunks = self.writer.chunks_written
             self._write(*item)
+            self._processed += 1
+            if self.writer.chunks_written != chunks:
+                self._caught_up()
             if self.samples.empty():
                 self._send_acks(force=True)
+
+    def _caught_up(self) -> None:
+        """A chunk reached the OS: every item handled so far is in the file."""
+        journal = self.journal  # the callback may switch it off meanwhile
+        if journal is not None:
+            journal.caught_up(self._processed)
 
     def _note_written(self, key: str, instance: int, sequence: int) -> None:
         if self.flow.clock != "sim":
@@ -237,6 +301,8 @@ class Recorder:
         self.writer.add_metadata(OPERATOR_FIELDS_METADATA, operator_fields_metadata(self.fields_by_operator))
         self.writer.add_metadata(ENDED_METADATA, {k: str(self.written_by_key.get(k, 0)) for k in sorted(self.ended)})
         self.writer.close(missed_per_key=dict(self.gaps.missed))
+        if self._journal is not None:  # the file is finished and synced: it holds everything
+            self._journal.discard()  # (also a journal switched off after an error: its files are there)
         self._token.undeclare()
 
 

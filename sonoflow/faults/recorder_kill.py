@@ -5,6 +5,11 @@ should lose at most the open chunk. A session of our own subscribes to the sourc
 recorder; at the kill (after a seeded random number of messages) the newest stamp it has seen is
 what the recording could at best hold. ``sonoflow recover`` (the real command) rewrites the cut
 file; the loss is that stamp minus the newest recovered one, in ms of stamps.
+
+Where a loss comes from: ``unsaved`` is the wall time from the newest saved message's receive time
+(its MCAP log time, stamped in the recorder's Zenoh callback) to the kill. The open chunk accounts
+for at most the age limit of it; anything beyond is the writer's backlog (received, queued, not yet
+written). ``loss - unsaved`` is what had not reached the recorder's callback at all (delivery lag).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import os
 import signal
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +53,7 @@ def run(profile: str = "quick") -> ScenarioResult:
     )
     lost_ms: list[float] = []
     lost_messages: list[int] = []
+    unsaved_ms: list[float] = []
     recovered_runs = 0
     for index in range(kills):
         outcome = _one_run(index, int(rng.integers(150, 600)), result.problems)
@@ -54,6 +61,7 @@ def run(profile: str = "quick") -> ScenarioResult:
             recovered_runs += 1
             lost_ms.append(outcome[0])
             lost_messages.append(outcome[1])
+            unsaved_ms.append(outcome[2])
     worst = max(lost_ms, default=float("nan"))
     result.figures = {
         "runs": kills,
@@ -61,6 +69,10 @@ def run(profile: str = "quick") -> ScenarioResult:
         "lost median (ms of stamps)": round(percentile(lost_ms, 0.5), 1),
         "lost max (ms of stamps)": round(worst, 1),
         "lost max (messages on the 250 Hz key)": max(lost_messages, default=0),
+        "unsaved at the kill median (ms wall)": round(percentile(unsaved_ms, 0.5), 1),
+        "unsaved at the kill max (ms wall)": round(max(unsaved_ms, default=float("nan")), 1),
+        "lost per run (ms)": " ".join(f"{v:.0f}" for v in lost_ms),
+        "unsaved per run (ms)": " ".join(f"{v:.0f}" for v in unsaved_ms),
         f"target loss ≤ {LOSS_TARGET_MS:g} ms": f"{'pass' if worst <= LOSS_TARGET_MS else 'FAIL'} (max {worst:.1f} ms)",
     }
     result.ok = not result.problems and recovered_runs == kills
@@ -69,8 +81,9 @@ def run(profile: str = "quick") -> ScenarioResult:
     return result
 
 
-def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[float, int] | None:
-    """One flow, one kill; (ms of stamps lost, messages lost) or None with a problem noted."""
+def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[float, int, float] | None:
+    """One flow, one kill; (ms of stamps lost, messages lost, ms of wall time unsaved at the kill)
+    or None with a problem noted."""
     from sonoflow.errors import SonoflowError
     from sonoflow.mcapio import read_recording
     from sonoflow.messages import stamp_ns_from_cdr
@@ -92,6 +105,7 @@ def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[floa
                 return None
             with seen.cond:
                 os.kill(pid, signal.SIGKILL)
+                kill_ns = time.time_ns()
                 last_payload, seen_count = seen.payload, seen.count
             code = flow.stop()
             log = flow.log()
@@ -106,7 +120,8 @@ def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[floa
                 problems.append(f"run {index + 1}: recover failed: {out.stderr[-500:]}")
                 return None
             recovered = read_recording(fixed)
-            stamps = [m.publish_time_ns for m in recovered.messages(keys=[key])]
+            saved = list(recovered.messages(keys=[key]))
+            stamps = [m.publish_time_ns for m in saved]
             msgtype = recovered.channels.get(key, "")
         except (OSError, SonoflowError) as exc:
             problems.append(f"run {index + 1}: {exc}")
@@ -118,5 +133,6 @@ def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[floa
         if last_seen_ns is None:
             problems.append(f"run {index + 1}: the last message seen has no stamp")
             return None
-        return max(0.0, (last_seen_ns - max(stamps)) / 1e6), max(0, seen_count - len(stamps))
+        unsaved_ms = (kill_ns - max(m.log_time_ns for m in saved)) / 1e6
+        return max(0.0, (last_seen_ns - max(stamps)) / 1e6), max(0, seen_count - len(stamps)), unsaved_ms
 

@@ -23,9 +23,11 @@ from sonoflow.mcapio import (
     DEFAULT_MAX_CHUNK_AGE_NS,
     MAX_CHUNK_UNCOMPRESSED_BYTES,
     MISSED_METADATA,
+    Journal,
     RecordedMessage,
     RecordingWriter,
     format_info,
+    journal_paths,
     read_recording,
     recover,
     summarize,
@@ -592,3 +594,120 @@ def test_data_section_crc_is_checked(tmp_path: Path) -> None:
     path.write_bytes(data)
     with pytest.raises(RecordingError, match=rf"DataEnd record at byte {data_end}: data section CRC"):
         read_recording(path)
+
+
+# -- the side journal (what the recorder writes in Zenoh's callback, so a SIGKILL loses less) -----
+JOURNAL_CHILD = textwrap.dedent(
+    """
+    import os, sys, time
+    from sonoflow.mcapio import Journal, RecordingWriter
+
+    writer = RecordingWriter(sys.argv[1], chunk_size=2000, max_chunk_age_ns=10**12)  # ~25 messages a chunk
+    journal = Journal(sys.argv[1], rotate_bytes=1500)
+    writer.add_channel("rig/robot/pose", "geometry_msgs/msg/Pose", "float64 x\\n")
+    for seq in range(int(sys.argv[3])):  # as sonoflow/recorder.py: the journal first, the chunk after
+        log_ns = 10**9 + seq * 10**6
+        payload = seq.to_bytes(8, "little") * 6
+        journal.write("rig/robot/pose", "geometry_msgs/msg/Pose", lambda _: "float64 x\\n", payload,
+                      log_time_ns=log_ns, publish_time_ns=log_ns, sequence=seq)
+        chunks = writer.chunks_written
+        writer.write("rig/robot/pose", payload, log_time_ns=log_ns, publish_time_ns=log_ns, sequence=seq)
+        if writer.chunks_written != chunks:
+            journal.caught_up(seq + 1)
+    open(sys.argv[2], "w").write("written")
+    time.sleep(600)  # the open chunk stays in memory until the SIGKILL
+    """
+)
+
+
+def test_sigkill_with_the_journal_loses_nothing_that_was_written(tmp_path: Path) -> None:
+    """The open chunk dies with the process; the journal gives it back, and old generations were
+    deleted on the way."""
+    path, ready, count = tmp_path / "killed.mcap", tmp_path / "ready", 140
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])}
+    child = subprocess.Popen([sys.executable, "-c", JOURNAL_CHILD, str(path), str(ready), str(count)], env=env,
+                             cwd=REPO_ROOT)
+    try:
+        deadline = time.monotonic() + 60
+        while not ready.exists():
+            assert child.poll() is None, "writer child died"
+            assert time.monotonic() < deadline, "writer child did not finish writing"
+            time.sleep(0.02)
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(10)
+    journals = journal_paths(path)
+    assert journals and journals[0].name != f"{path.name}.journal-0"  # rotated, and the first one released
+    in_chunks = len(list(read_recording(path).messages()))
+    assert 0 < in_chunks < count  # some chunks were finished, the last one was open
+    fixed = tmp_path / "fixed.mcap"
+    assert recover(path, fixed) == count
+    again = read_recording(fixed)
+    assert again.complete
+    assert [m.sequence for m in again.messages()] == list(range(count))  # no gap, no duplicate
+    assert f"{count - in_chunks} more messages from its journal" in again.metadata["sonoflow.recovered"]["note"]
+    with open(fixed, "rb") as stream:  # the recovered file is a plain indexed MCAP
+        reader = make_reader(stream, validate_crcs=True)
+        assert sum(1 for _ in reader.iter_messages()) == count
+
+
+def _journal_with(path: Path, count: int, **kwargs: int) -> Journal:
+    journal = Journal(path, **kwargs)
+    for i in range(count):
+        journal.write("rig/probe/image" if i % 3 else "rig/robot/pose",
+                      "sensor_msgs/msg/Image" if i % 3 else "geometry_msgs/msg/Pose",
+                      lambda t: IMAGE_DEF if t == "sensor_msgs/msg/Image" else POSE_DEF, bytes([i]) * 100,
+                      log_time_ns=T0_NS + i, publish_time_ns=T0_NS + i, sequence=i)
+    return journal
+
+
+def test_journal_generations_go_only_once_the_recording_holds_them(tmp_path: Path) -> None:
+    path = tmp_path / "rec.mcap"
+    stale = tmp_path / "rec.mcap.journal-7"
+    stale.write_bytes(b"a previous run's")
+    journal = _journal_with(path, 10, rotate_bytes=500)
+    assert not stale.exists()  # a new recording at the path is not mixed with an old journal
+    journal.caught_up(3)  # rotates (over 500 bytes); generation 0 still holds items 4..10
+    assert [p.name for p in journal.generations] == ["rec.mcap.journal-0", "rec.mcap.journal-1"]
+    journal.caught_up(9)
+    assert [p.name for p in journal.generations] == ["rec.mcap.journal-0", "rec.mcap.journal-1"]
+    journal.caught_up(10)  # everything of generation 0 is in the recording now
+    assert [p.name for p in journal.generations] == ["rec.mcap.journal-1"] == [p.name for p in journal_paths(path)]
+    journal.discard()
+    assert journal_paths(path) == []
+    with pytest.raises(RecordingError, match="already discarded"):
+        journal.caught_up(10)
+
+
+def test_a_journal_is_an_mcap_stream_and_a_cut_one_is_read_up_to_the_cut(tmp_path: Path) -> None:
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Channel, Header, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "rec.mcap"
+    _journal_with(path, 10)
+    (journal,) = journal_paths(path)
+    kinds = []
+    with open(journal, "rb") as stream, pytest.raises(EndOfFile):  # no Footer: the recorder was killed
+        for record in StreamReader(stream, skip_magic=False).records:
+            kinds.append(type(record))
+    assert kinds[0] is Header and kinds.count(Schema) == 2 and kinds.count(Channel) == 2
+    assert kinds.count(Message) == 10
+    data = journal.read_bytes()
+    journal.write_bytes(data[: len(data) - 50])  # cut inside the last Message
+    with RecordingWriter(path) as writer:  # a recording that died before its first chunk...
+        writer.add_channel("rig/robot/pose", "geometry_msgs/msg/Pose", POSE_DEF)
+    data = path.read_bytes()
+    path.write_bytes(data[: data.index(b"\x0f")])  # ...cut before DataEnd: no chunk, no footer
+    fixed = tmp_path / "fixed.mcap"
+    assert recover(path, fixed) == 9
+    got = read_recording(fixed)
+    assert sorted(m.sequence for m in got.messages()) == list(range(9))
+    assert got.channels == {"rig/robot/pose": "geometry_msgs/msg/Pose", "rig/probe/image": "sensor_msgs/msg/Image"}
+
+
+def test_a_complete_recording_ignores_a_stray_journal(tmp_path: Path) -> None:
+    path = tmp_path / "rec.mcap"
+    expected = _write_sample(path, count=6)
+    _journal_with(path, 4)
+    assert recover(path, tmp_path / "fixed.mcap") == len(expected)
