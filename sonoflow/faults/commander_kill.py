@@ -75,8 +75,10 @@ RETRACT_AFTER_MS = 1000.0
 """The robot's retract timer (its default): stale this long after the hold, it retracts."""
 TICK_MS = 10.0
 RETRACT_SILENCE_MS = STALE_AFTER_MS + RETRACT_AFTER_MS
-"""A commander silent longer than this (in stamps) makes the robot retract, within about a tick:
-the robot takes a command up to a tick before its stamp, and holds a physics step after the limit."""
+"""A commander silent longer than this (in stamps) makes the robot retract, give or take a tick:
+it holds a physics step after the stale limit and retracts RETRACT_AFTER_MS later, but takes a
+command a tick before its stamp (commands merge before the tick of the same stamp), so a silence of
+1090 ms still ended in tracking, and one of 1100 ms or more retracts."""
 
 ANALYSIS = """\
   - id: force
@@ -187,7 +189,7 @@ def _judge_kill(reading: HoldReading, label: str, problems: list[str]) -> None:
         return
     # The robot's rule: a silence past stale + retract timer retracts it (for good, until reset).
     must_retract = reading.gap_ms > RETRACT_SILENCE_MS + 2 * TICK_MS
-    may_retract = reading.gap_ms > RETRACT_SILENCE_MS - 2 * TICK_MS
+    may_retract = reading.gap_ms > RETRACT_SILENCE_MS
     check_hold(reading, label, problems, retract_ok=may_retract)
     if must_retract and reading.retract_ns is None:
         problems.append(f"{label}: the robot did not retract after a {reading.gap_ms:.0f} ms silence (stamps)")
@@ -311,7 +313,7 @@ def _measure(workdir: Path, kills: int, analysis_kills: int, problems: list[str]
                 break
             target = watch.commands
             silence_ms = _silence_ms(watch.command_stamps, kill_ns)
-            if silence_ms > RETRACT_SILENCE_MS - 2 * TICK_MS:
+            if silence_ms > RETRACT_SILENCE_MS + TICK_MS:
                 out.retract_stop = (f"after kill {index + 1} (silent {silence_ms:.0f} ms of stamps) the robot "
                                     f"retracts and stays retracted until reset: no further kill")
                 break

@@ -68,3 +68,19 @@ def test_the_commanders_own_silences_are_told_apart_from_the_injected_one() -> N
     assert holds_in(trace, 0, 3000 * MS, 80 * MS) == [(1081 * MS, "stale_command", True)]
     trace.events.append((2500 * MS, "hold", "stale_force"))  # not the commander's silence
     assert holds_in(trace, 2000 * MS, 3000 * MS, 80 * MS) == [(2500 * MS, "stale_force", False)]
+
+
+def test_a_commander_kill_may_retract_the_robot_only_after_a_silence_past_its_timers() -> None:
+    from sonoflow.faults.commander_kill import _judge_kill
+
+    held = read_hold(_trace(hold_at_ms=1081), 1005 * MS)  # silent 510 ms: it must track again
+    problems: list[str] = []
+    _judge_kill(held, "kill 1", problems)
+    assert problems == []
+    long = _trace(hold_at_ms=1081, retract_at_ms=2081)
+    long.commands = [s for s in long.commands if not 1000 * MS < s < 2200 * MS]  # silent 1200 ms
+    _judge_kill(read_hold(long, 1005 * MS), "kill 2", problems)
+    assert problems == []  # its rule: retract
+    early = _trace(hold_at_ms=1081, retract_at_ms=1300)  # silent 510 ms, yet retracted
+    _judge_kill(read_hold(early, 1005 * MS), "kill 3", problems)
+    assert problems == ["kill 3: the robot retracted (219 ms of stamps after its hold)"]
