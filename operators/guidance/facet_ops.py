@@ -14,6 +14,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from sonoflow.errors import MessageError
 from sonoflow.messages import Image, Sample, UsImageInfo, array_from_image, header, stamp_ns_of
 from sonoflow.operator import Context, Operator, Yields
 
@@ -56,9 +57,13 @@ class FacetFrameClassifier(Operator):
             from operators.levels.classifier import predict
             from operators.levels.dataset import resize_frame
 
-            pixels = resize_frame(array_from_image(msg), self.size)
-            value = float(predict(self.model, [pixels], size=self.size)[0])
-            self.classified += 1
+            try:
+                pixels = resize_frame(array_from_image(msg), self.size)
+            except (MessageError, ValueError) as exc:
+                ctx.log.warning("frame at %d ns not classified: %s", stamp_ns, exc)
+            else:
+                value = float(predict(self.model, [pixels], size=self.size)[0])
+                self.classified += 1
         yield "probability", Sample(header=header(stamp_ns, msg.header.frame_id), value=value)
 
     def status_fields(self) -> dict[str, Any]:

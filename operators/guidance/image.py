@@ -53,15 +53,16 @@ def spinous_lateral_offset(image: NDArray[np.uint8], *, lateral_spacing_m: float
     img = np.asarray(image)
     if img.ndim != 2 or img.shape[0] < 8 or img.shape[1] < 8:
         raise ImageError(f"image: expected a 2-D B-mode frame of at least 8 x 8, got shape {img.shape}")
-    if not (lateral_spacing_m > 0 and axial_spacing_m > 0):
-        raise ImageError(f"pixel spacing must be positive, got lateral {lateral_spacing_m}, axial {axial_spacing_m}")
+    if not (1e-7 < lateral_spacing_m < 1 and 1e-7 < axial_spacing_m < 1):
+        raise ImageError(f"pixel spacing must be 0.1 um to 1 m, got lateral {lateral_spacing_m}, "
+                         f"axial {axial_spacing_m}")
     r0 = round(band_top_m / axial_spacing_m)
     r1 = min(img.shape[0], round(band_bottom_m / axial_spacing_m))
     if r1 - r0 < 4:
         raise ImageError(f"depth band {band_top_m * 1e3:.1f}-{band_bottom_m * 1e3:.1f} mm holds {r1 - r0} rows of "
                          f"{axial_spacing_m * 1e3:.3f} mm: too few")
     profile = img[r0:r1].astype(np.float64).mean(axis=0)
-    profile = _box_blur_1d(profile, max(1, round(0.001 / lateral_spacing_m)))
+    profile = _box_blur_1d(profile, min(img.shape[1], max(1, round(0.001 / lateral_spacing_m))))
     median = float(np.median(profile))
     if median <= 1.0:
         return None

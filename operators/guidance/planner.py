@@ -29,6 +29,7 @@ from simrig.controller import Pose, matrix_to_quat, quat_to_matrix
 from simrig.ops.common import SubjectConfig, pose_msg
 from simrig.sweep import SweepConfig, default_force_n, subject_sweep_span_m
 from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW
+from sonoflow.errors import MessageError
 from sonoflow.messages import (
     Image,
     PoseStamped,
@@ -178,7 +179,7 @@ class GuidancePlanner(Operator):
         try:
             offset = spinous_lateral_offset(array_from_image(msg), axial_spacing_m=spacing[0],
                                             lateral_spacing_m=spacing[1])
-        except ImageError as exc:
+        except (ImageError, MessageError) as exc:
             ctx.log.warning("frame at %d ns: %s", stamp_ns, exc)
             offset = None
         lateral = offset.offset_m if offset is not None and offset.contrast < 0.9 else None

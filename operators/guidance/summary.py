@@ -70,6 +70,21 @@ def facet_result(probability: list[float], poses: list[np.ndarray], sweep: dict[
     return out
 
 
+REPORT_KEYS = frozenset({"target", "target_kind", "joint", "outcome", "reason", "failed_stage", "stages",
+                         "target_estimate_m", "servo", "sagittal", "count"})
+
+
+def _report_of_json(text: str) -> dict[str, Any] | None:
+    """The planner's report from its last stage message; None when the text is not one."""
+    try:
+        report = json.loads(text)
+    except ValueError:
+        return None
+    if not isinstance(report, dict) or not report.keys() >= REPORT_KEYS:
+        return None
+    return report
+
+
 class GuidanceSummary(Operator):
     """Collects the guidance's stages, poses and facet probabilities; writes the summary at the end."""
 
@@ -104,7 +119,9 @@ class GuidanceSummary(Operator):
             self._stage = str(msg.stage)
             self._stage_counts[self._stage] = self._stage_counts.get(self._stage, 0) + 1
             if msg.json:
-                self._report = json.loads(msg.json)
+                self._report = _report_of_json(msg.json)
+                if self._report is None:
+                    ctx.log.warning("stage at %d ns: its json is not a guidance report: ignored", stamp_ns)
         elif self._stage.startswith("sagittal_") and math.isfinite(msg.value) and self._pose is not None:
             probs, poses = self._frames.setdefault(self._stage.removeprefix("sagittal_"), ([], []))
             probs.append(float(msg.value))
