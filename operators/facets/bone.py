@@ -25,7 +25,8 @@ Chosen on the rig's bone masks (64 x 64 frames of the medium facet set, subjects
 0.883, ``I C (1 - C_below)`` 0.913 at a 3-pixel offset and 0.932 at 2 pixels (2 mm, the default),
 with ``D`` over the 2 mm band below 0.953 (0.951 over 6 mm); Gaussian smoothing of the image
 lowers it on these 1-pixel-thick masks (0.918 at sigma 0.7 px, without ``D``).
-:func:`mask_scores` measures it (tests/unit/test_facets_bone.py).
+On all 440 test frames of that set (every 6th, ``sonoflow evaluate facets-bone``) the AUC is 0.925
+against brightness's 0.813. :func:`mask_scores` measures it (tests/unit/test_facets_bone_rig.py).
 """
 
 from __future__ import annotations

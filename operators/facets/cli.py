@@ -100,6 +100,37 @@ def cmd_evaluate_facets(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate_facets_bone(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from operators.facets.bone import bone_probability, mask_scores
+    from operators.facets.dataset import FacetDatasetError, load_manifest, load_subject, split_entries
+
+    try:
+        manifest = load_manifest(args.data)
+        row_spacing_m = float(manifest["settings"]["depth_m"]) / int(manifest["settings"]["size"])
+        frames, masks = [], []
+        for entry in split_entries(args.data, args.split):
+            for sweep in load_subject(Path(args.data) / entry["file"]).sweeps.values():
+                frames.append(sweep.frames[::args.every])
+                masks.append(sweep.bone_mask[::args.every])
+    except FacetDatasetError as exc:
+        print(f"error: {exc}")
+        return 2
+    f, m = np.concatenate(frames), np.concatenate(masks)
+    p = np.stack([bone_probability(x, row_spacing_m) for x in f])
+    print(f"{len(f)} frames of the {args.split} split (every {args.every}th), bone pixels {m.mean():.4f}; "
+          f"precision / recall with {args.tolerance} px slack")
+    print("| map | ROC AUC | threshold | precision | recall |")
+    print("|---|---|---|---|---|")
+    bright = f.astype(np.float64) / 255.0
+    for name, values in (("bone probability", p), ("brightness (baseline)", bright)):
+        for t in args.thresholds if name == "bone probability" else [float(np.quantile(bright, 1 - (p >= 0.1).mean()))]:
+            s = mask_scores(values, m, threshold=t, tolerance_px=args.tolerance)
+            print(f"| {name} | {s['auc']:.3f} | {t:.3f} | {s['precision']:.3f} | {s['recall']:.3f} |")
+    return 0
+
+
 def cmd_evaluate_facets_bone_real(args: argparse.Namespace) -> int:
     from operators.facets.real import figure, real_bone_maps, report_rows
 
@@ -143,12 +174,12 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     t.add_argument("--out", required=True, help="WEIGHTS.pt (metadata beside it as WEIGHTS.json)")
     t.add_argument("--quick", action="store_true",
                    help="frame: the small CNN for 6 epochs at lr 0.002 (about a minute on one core); heatmap: width 8, "
-                        "4 epochs on every second facet frame")
+                        "12 epochs at lr 0.003")
     t.add_argument("--arch", choices=["resnet18", "small"], default=None, help="default resnet18 (quick: small)")
-    t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 6); heatmap 12 (quick: 4)")
+    t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 6); heatmap 12")
     t.add_argument("--width", type=int, default=None, help="heatmap: U-Net channels at full resolution (default 16)")
     t.add_argument("--stride", type=int, default=None,
-                   help="heatmap: train on every STRIDE-th facet frame (default 1, quick 2)")
+                   help="heatmap: train on every STRIDE-th facet frame (default 1)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 1)")
     t.set_defaults(func=cmd_train_facets)
@@ -162,6 +193,15 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     e.add_argument("--out", default="results/facets", help="directory for facets.md and facets.csv")
     e.add_argument("--threads", type=int, default=1)
     e.set_defaults(func=cmd_evaluate_facets)
+
+    b = groups["evaluate"].add_parser(
+        "facets-bone", help="the bone probability map against a facet dataset's bone masks, beside brightness")
+    b.add_argument("--data", required=True, help="directory from `sonoflow dataset facets`")
+    b.add_argument("--split", default="test", choices=["test", "val", "train"])
+    b.add_argument("--every", type=int, default=6, help="every N-th frame of each sweep (default 6)")
+    b.add_argument("--tolerance", type=int, default=1, help="pixels of slack for precision / recall (default 1)")
+    b.add_argument("--thresholds", type=float, nargs="+", default=[0.05, 0.1, 0.2])
+    b.set_defaults(func=cmd_evaluate_facets_bone)
 
     r = groups["evaluate"].add_parser(
         "facets-bone-real", help="the bone probability map on the real in-vivo frames of shared/data/real_us (figure)")

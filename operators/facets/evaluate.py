@@ -126,10 +126,11 @@ def summarise(results: Sequence[JointResult]) -> dict[str, Any]:
 
 
 LOC_METHODS = ("heatmap, classifier plane", "heatmap, true plane", "mean offset, classifier plane",
-               "mean offset, prior (no image)")
+               "mean offset, true plane", "mean offset, prior (no image)")
 """Joint localisation: the heat-map U-Net on the centre frame of the classifier's plane (the method) and
 of the true labels' plane (its own error), and the trivial in-plane answer (the training joints' mean
-position in the probe frame) on the classifier's plane and on the no-image prior's frame."""
+position in the probe frame) on each of those planes and on the no-image prior's frame.  The image is
+the plane's centre frame, mapped through that frame's own pose."""
 
 
 @dataclass(frozen=True)
@@ -176,16 +177,17 @@ def localise_sweep(sweep: FacetSweep, probability: np.ndarray, subject: int, bmi
     bone = params_from_dict(meta["bone_map"])
     mean = meta["train_mean_joint_probe_m"]
     frames: dict[str, int | str] = {}
-    for key, p, gate in (("classifier", probability, True), ("true", sweep.frame_label.astype(np.float64), True)):
+    for key, p in (("classifier", probability), ("true", sweep.frame_label.astype(np.float64))):
         try:
-            frames[key] = identify_plane(p, sweep.frame_pose, expected_position_m=expected_position_m(sweep)
-                                         if gate else None).centre_index
+            plane = identify_plane(p, sweep.frame_pose, expected_position_m=expected_position_m(sweep))
+            frames[key] = plane.centre_index
         except NoFacetPlane as exc:
             frames[key] = str(exc)
     frames["prior"] = int(np.argmin(np.abs(sweep.frame_pose[:, 1, 3] - float(sweep.info["centre_y_m"]))))
     out = []
     for method, key, heat in ((LOC_METHODS[0], "classifier", True), (LOC_METHODS[1], "true", True),
-                              (LOC_METHODS[2], "classifier", False), (LOC_METHODS[3], "prior", False)):
+                              (LOC_METHODS[2], "classifier", False), (LOC_METHODS[3], "true", False),
+                              (LOC_METHODS[4], "prior", False)):
         k = frames[key]
         if isinstance(k, str):
             nan = math.nan

@@ -283,8 +283,9 @@ class HeatmapTrainConfig:
 
 
 def quick_heatmap_config(seed: int = 0) -> HeatmapTrainConfig:
-    """Width 8, 4 epochs at 0.002 on every second facet frame: the tests' round trip (tens of seconds)."""
-    return HeatmapTrainConfig(width=8, epochs=4, lr=2e-3, seed=seed, stride=2)
+    """Width 8, 12 epochs at 0.003 (0.0009 from epoch 9): the tests' round trip on a quick set's few hundred
+    facet frames (4 epochs gave 15 mm on the validation frames; a minute or two on one core)."""
+    return HeatmapTrainConfig(width=8, epochs=12, lr=3e-3, lr_step_epochs=8, seed=seed, stride=1)
 
 
 def _augment(x: Any, t: Any, cfg: HeatmapTrainConfig, generator: Any) -> tuple[Any, Any]:

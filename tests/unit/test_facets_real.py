@@ -25,7 +25,7 @@ def test_lumbar_map_lights_echoes_with_shadows_below() -> None:
     for frame in (0, 4):
         ours = next(r for r in rows if r["frame"] == frame and r["method"] == "bone probability")
         base = next(r for r in rows if r["frame"] == frame and r["method"] != "bone probability")
-        assert ours["shadow_ratio"] < 0.7, ours  # measured 0.42 / 0.36
+        assert ours["shadow_ratio"] < 0.7, ours  # measured 0.30 / 0.30
         assert ours["echo_ratio"] > 2.0, ours
         assert base["shadow_ratio"] > 0.9, base  # brightness picks layers sound passes (1.03 / 1.12)
         assert ours["top_depth_mm"] > base["top_depth_mm"] + 5.0
