@@ -63,6 +63,9 @@ from sonoflow.faults.robot_trace import (
 NAME = "commander-kill"
 KILLS = {"quick": 2, "full": 20}
 ANALYSIS_KILLS = {"quick": 1, "full": 5}
+MAX_FLOWS = {"quick": 1, "full": 6}
+"""Flows a profile may start for its kills: a kill whose silence outlasts the robot's retract timer
+retracts it for good (until reset), so the next kills need a fresh flow."""
 SEED = 17
 RESTART_TARGET_S = 1.0
 WINDOW_MS = 1000.0
@@ -105,6 +108,7 @@ def run(profile: str = "quick", parts: tuple[str, ...] = PARTS) -> ScenarioResul
     kills (the tests run them in flows of their own, each short)."""
     kills = KILLS[profile] if "commander" in parts else 0
     analysis_kills = ANALYSIS_KILLS[profile] if "analysis" in parts else 0
+    rng = np.random.default_rng(SEED)
     injected = []
     if kills:
         injected.append(f"SIGKILL of the planner commanding the robot (restart on-failure, backoff 0, "
@@ -112,26 +116,44 @@ def run(profile: str = "quick", parts: tuple[str, ...] = PARTS) -> ScenarioResul
     if analysis_kills:
         injected.append(f"SIGKILL of the force processor (not the commander) {analysis_kills} times")
     result = ScenarioResult(scenario=NAME, injected="; ".join(injected) + " in a recorded wall flow", reaction="")
+    segments: list[_Measured] = []
     with tempfile.TemporaryDirectory(prefix="sonoflow-faults-") as tmp:
-        measured = _measure(Path(tmp), kills, analysis_kills, result.problems)
-    trace = measured.trace
-    readings = [read_hold(trace, kill_ns) for kill_ns in measured.kills_ns]
-    for index, reading in enumerate(readings):
-        _judge_kill(reading, f"kill {index + 1}", result.problems)
-    restart_s = measured.restart_s
-    analysis = [_judge_analysis(trace, k, f"analysis kill {i + 1}", result.problems)
-                for i, k in enumerate(measured.analysis_ns)]
+        left = kills
+        for segment in range(MAX_FLOWS[profile]):
+            # A retracted robot stays so until reset: the kills go on in a fresh flow.
+            measured = _measure(Path(tmp), left, analysis_kills if segment == 0 else 0, result.problems,
+                                rng=rng, tag=str(segment))
+            segments.append(measured)
+            left -= len(measured.kills_ns)
+            if left <= 0 or not measured.retract_stop:
+                break
+    readings: list[HoldReading] = []
+    restart_s: list[float] = []
+    own: list[tuple[int, int]] = []
+    stale_ns = round(STALE_AFTER_MS * 1e6)
+    for measured in segments:
+        trace = measured.trace
+        got = [read_hold(trace, kill_ns) for kill_ns in measured.kills_ns]
+        for reading in got:
+            _judge_kill(reading, f"kill {len(readings) + 1}", result.problems)
+            readings.append(reading)
+        restart_s += measured.restart_s
+        faults = [(r.last_command_ns or r.fault_ns, r.next_command_ns or r.fault_ns) for r in got]
+        own += command_gaps(trace, stale_ns, skip=faults)
+        if kills and trace.command_instances != len(got) + 1:
+            result.problems.append(f"a recording has {trace.command_instances} planner instances, "
+                                   f"expected {len(got) + 1}")
+    first = segments[0]
+    analysis = [_judge_analysis(first.trace, k, f"analysis kill {i + 1}", result.problems)
+                for i, k in enumerate(first.analysis_ns)]
     resumed = sum(1 for r in readings if r.track_ns is not None)
     retracted = sum(1 for r in readings if r.retract_ns is not None)
-    stale_ns = round(STALE_AFTER_MS * 1e6)
-    faults = [(r.last_command_ns or r.fault_ns, r.next_command_ns or r.fault_ns) for r in readings]
-    own = command_gaps(trace, stale_ns, skip=faults)
-    if kills and trace.command_instances != len(readings) + 1:
-        result.problems.append(f"the recording has {trace.command_instances} planner instances, "
-                               f"expected {len(readings) + 1}")
+    instances = sum(m.trace.command_instances for m in segments)
+    stops = [m.retract_stop for m in segments if m.retract_stop]
     commander: dict[str, float | int | str] = {
-        "commander kills": len(readings) if not measured.retract_stop else f"{len(readings)} of {kills}: "
-                                                                            f"{measured.retract_stop}",
+        "commander kills": (f"{len(readings)} in {len(segments)} flows (a fresh flow after each retract)"
+                            if len(segments) > 1 else len(readings)),
+        "retracts that ended a flow": "; ".join(stops) or "none",
         "held / robot tracking at the kill": f"{sum(1 for r in readings if r.hold_ns is not None)} / "
                                              f"{sum(seen(r) for r in readings)}",
         "per kill": per_fault_text(readings, [f"restart {s:.2f} s" for s in restart_s]),
@@ -144,7 +166,7 @@ def run(profile: str = "quick", parts: tuple[str, ...] = PARTS) -> ScenarioResul
         "sweep resumed (robot tracking the restarted planner)": f"{resumed} / {len(readings)}",
         "force in the 1 s after tracking again (N)": span_text(overall([r.force_after_n for r in readings])),
         "retracted (silence > stale + retract timer)": retracted,
-        "planner instances in recording": trace.command_instances,
+        "planner instances in the recordings": instances,
     }
     worst = max(restart_s, default=float("inf"))
     commander[f"target restart ≤ {RESTART_TARGET_S:g} s"] = (
@@ -155,14 +177,14 @@ def run(profile: str = "quick", parts: tuple[str, ...] = PARTS) -> ScenarioResul
             f"{sum(a.caused for a in analysis)} / {sum(a.own for a in analysis)}"),
         "analysis: force in the window (N)": ", ".join(a.force for a in analysis) or "-",
         "analysis: kill→force processor ready max (s)": round(
-            max(measured.analysis_restart_s, default=float("nan")), 3),
+            max(first.analysis_restart_s, default=float("nan")), 3),
     }
     result.figures = {**(commander if kills else {}), **(analysed if analysis_kills else {}),
         "other command silences > 80 ms (the planner's own)": f"{len(own)} (longest "
                                                               f"{max((g for _, g in own), default=0) / 1e6:.0f} ms)",
-        "planner ticks skipped (late)": measured.skipped,
-        "robot commands dropped": measured.dropped,
-        "robot behind the wall clock, most (s)": round(measured.lag_s, 2),
+        "planner ticks skipped (late)": _total([m.skipped for m in segments]),
+        "robot commands dropped": _total([m.dropped for m in segments]),
+        "robot behind the wall clock, most (s)": round(max(m.lag_s for m in segments), 2),
     }
     result.ok = not result.problems
     reactions = []
@@ -269,11 +291,16 @@ def _silence_ms(stamps: list[int], kill_ns: int) -> float:
     return (after - before) / 1e6
 
 
-def _measure(workdir: Path, kills: int, analysis_kills: int, problems: list[str]) -> _Measured:
-    """Run the flow, inject the kills (analysis ones first, while the first planner runs), wait for
+def _total(values: list[int | str]) -> int | str:
+    """The sum of per-flow counts, or the first that is not a count (an unreadable recording)."""
+    return next((v for v in values if isinstance(v, str)), sum(v for v in values if isinstance(v, int)))
+
+
+def _measure(workdir: Path, kills: int, analysis_kills: int, problems: list[str], *,
+             rng: np.random.Generator, tag: str = "") -> _Measured:
+    """Run a flow, inject the kills (analysis ones first, while the first planner runs), wait for
     the robot's stamps to pass the last one, and read the recording."""
-    rng = np.random.default_rng(SEED)
-    name = f"faultcmd{os.getpid()}"
+    name = f"faultcmd{os.getpid()}x{tag}"
     rec = workdir / f"{name}.mcap"
     out = _Measured(trace=RobotTrace())
     with running_flow(workdir, name, flow_text(name, kills, analysis_kills), "--record", str(rec),

@@ -19,12 +19,12 @@ def test_the_robot_holds_after_every_commander_kill_and_follows_the_restarted_pl
     result = commander_kill.run("quick", parts=("commander",))
     assert result.ok, result.problems
     figures = result.figures
-    kills = figures["commander kills"]
-    made = kills if isinstance(kills, int) else int(str(kills).split(" of ")[0])
-    assert made >= 1 and (made == commander_kill.KILLS["quick"] or "retracts" in str(kills)), kills
+    made = figures["commander kills"]
+    assert isinstance(made, int) and made >= 1, made  # the quick profile runs one flow
+    assert made == commander_kill.KILLS["quick"] or figures["retracts that ended a flow"] != "none"
     held, _tracking = (int(n) for n in str(figures["held / robot tracking at the kill"]).split(" / "))
     assert held == made
-    assert figures["planner instances in recording"] == made + 1
+    assert figures["planner instances in the recordings"] == made + 1
     assert float(figures["silence max (ms of stamps)"]) > commander_kill.STALE_AFTER_MS  # the gap is recorded
     hold_max = float(figures["last command→hold max (ms of stamps)"])
     assert hold_max != hold_max or hold_max <= HOLD_TARGET_MS  # nan: every kill fell in a hold already
