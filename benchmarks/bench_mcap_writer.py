@@ -15,7 +15,8 @@ streams: a 1 MiB chunk then spans seconds.
   OS once its write returns, so the window is 0 by construction; its cost is the extra write.
 
 Rows: our writer at the default chunk age and at each ``--ages-ms``, our writer plus the journal
-(as the recorder runs it), and the plain mcap Writer as the baseline.
+(as the recorder runs it), the journal's writes alone (its added cost, steadier than the
+difference of two noisy rows), and the plain mcap Writer as the baseline.
 
 Run: ``python benchmarks/bench_mcap_writer.py [--seconds 10] [--repeats 3] [--ages-ms 25]``.
 """
@@ -94,6 +95,21 @@ def ours(path: Path, *, max_chunk_age_ns: int = DEFAULT_MAX_CHUNK_AGE_NS, journa
         side.discard()
 
 
+def journal_only(path: Path) -> Iterator[Sink]:
+    """The journal's writes alone: what it adds to a recorder, without the chunk writer's noise."""
+    side = Journal(path)
+    types = {IMAGE_KEY: (IMAGE_TYPE, IMAGE_DEF), POSE_KEY: (POSE_TYPE, POSE_DEF)}
+
+    def sink(key: str, payload: bytes, log_time_ns: int, sequence: int) -> None:
+        msgtype, definition = types[key]
+        side.write(key, msgtype, lambda _: definition, payload, log_time_ns=log_time_ns,
+                   publish_time_ns=log_time_ns, sequence=sequence)
+
+    yield sink
+    side.discard()
+    path.write_bytes(b"")  # nothing recorded: the table's file and loss columns say so
+
+
 def plain(path: Path) -> Iterator[Sink]:
     writer = Writer(str(path), compression=CompressionType.ZSTD)  # default 1 MiB chunks
     writer.start(profile="ros2", library="bench")
@@ -161,6 +177,7 @@ def main() -> None:
     for age in args.ages_ms:
         writers.append((f"ours ({kib} KiB / {age:g} ms)", partial(ours, max_chunk_age_ns=int(age * 1e6))))
     writers.append((f"ours ({kib} KiB / {age_ms:g} ms) + journal", partial(ours, journal=True)))
+    writers.append(("journal alone (its added cost)", journal_only))
     writers.append(("mcap Writer (1 MiB chunks)", plain))
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_mcap_") as tmp:
@@ -171,7 +188,11 @@ def main() -> None:
                 runs = [throughput(factory, path, events) for _ in range(args.repeats)]
                 best_s, best_cpu_s = min(r[0] for r in runs), min(r[1] for r in runs)
                 file_mb = path.stat().st_size / 1e6
-                worst_ms, mean_ms, chunks = loss_windows_ms(factory, path, events)
+                if factory is journal_only:
+                    worst_ms = mean_ms = float("nan")
+                    chunks = 0
+                else:
+                    worst_ms, mean_ms, chunks = loss_windows_ms(factory, path, events)
                 if name.endswith("+ journal"):  # every message reached the OS in the journal first
                     worst_ms = mean_ms = 0.0
                 rows.append(

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -372,8 +373,6 @@ JOURNAL_SUFFIX = ".journal-"
 """``REC.mcap.journal-N``: the side journals of a recording still being written (see :class:`Journal`)."""
 DEFAULT_JOURNAL_ROTATE_BYTES = 4 << 20
 """A journal generation this big is closed at the next finished chunk, so it can go once the file has it."""
-
-
 _JOURNAL_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # _REC_HEAD then _MSG_HEAD, packed at once
 
 
@@ -391,13 +390,13 @@ class Journal:
 
     The recording proper keeps a message in memory until its chunk is finished (and behind that,
     the writer's queue); killed, the process loses both. The journal takes each message in one
-    ``os.write`` the moment it is received, and what reached the OS survives the process. It is an
+    ``os.writev`` the moment it is received, and what reached the OS survives the process. It is an
     unchunked MCAP stream (magic, Header, Schema, Channel and Message records, no Footer), so
     :func:`recover` (and a stock MCAP stream reader) can read it.
 
     Each message gets an item index (:meth:`skip` counts one that is not recorded), so the writer
     can say how far the recording has them: :meth:`caught_up` after every finished chunk starts a
-    new generation (``REC.journal-0``, ``-1``, ...) once the current one is ``rotate_bytes`` big, and
+    new generation (``REC.mcap.journal-0``, ``-1``, ...) once the current one is ``rotate_bytes`` big, and
     deletes every generation the recording wholly holds, keeping the journal small. :meth:`discard`
     deletes them all after a clean close. Thread-safe: the recorder writes from Zenoh's callback
     threads and calls :meth:`caught_up` from its writer thread.
@@ -405,8 +404,6 @@ class Journal:
 
     def __init__(self, recording: str | Path, *, profile: str = "ros2",
                  rotate_bytes: int = DEFAULT_JOURNAL_ROTATE_BYTES) -> None:
-        import threading
-
         if rotate_bytes <= 0:
             raise RecordingError(f"rotate_bytes must be positive, got {rotate_bytes}")
         self.recording = Path(recording)
