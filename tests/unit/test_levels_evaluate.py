@@ -33,7 +33,7 @@ from operators.levels.metrics import score_levels
 from operators.levels.synthetic import jittered_tips, synthetic_truth
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from levels_cohort_helper import subject_arrays, train_tiny_classifier, write_cohort
+from levels_cohort_helper import subject_arrays
 
 torch.set_num_threads(1)
 
@@ -125,10 +125,8 @@ def test_peak_counter_counts_every_peak_from_the_start() -> None:
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    root = write_cohort(tmp_path_factory.mktemp("cohort"), train=4, test=3)
-    weights = train_tiny_classifier(root, tmp_path_factory.mktemp("clf") / "tiny.pt")
-    return root, weights
+def tiny(tiny_levels_cohort: tuple[Path, Path]) -> tuple[Path, Path]:
+    return tiny_levels_cohort  # tests/unit/conftest.py: the cohort and classifier test_levels_train_tcn.py reads
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from operators.levels.tcn import accuracy, load_tcn
 from operators.levels.train_tcn import run_training, sweep_signals_of, train_from_cohort
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from levels_cohort_helper import train_tiny_classifier, write_cohort
+from levels_cohort_helper import write_cohort
 
 torch.set_num_threads(1)
 
@@ -49,12 +49,12 @@ def test_bad_mode_and_missing_data_are_refused(tmp_path: Path, capsys: pytest.Ca
 
 
 @pytest.mark.slow
-def test_train_tcn_learns_above_chance_on_held_out_subjects(tmp_path: Path) -> None:
+def test_train_tcn_learns_above_chance_on_held_out_subjects(tiny_levels_cohort: tuple[Path, Path],
+                                                           tmp_path: Path) -> None:
     from operators.levels.classifier import load_classifier
     from operators.levels.train_tcn import cohort_signals, sequences_of
 
-    root = write_cohort(tmp_path / "cohort", train=5, test=2)
-    weights = train_tiny_classifier(root, tmp_path / "clf.pt")
+    root, weights = tiny_levels_cohort  # 5 training subjects (one kept for validation), test 2000-2002
     written = train_from_cohort(root, weights, tmp_path / "tcn", modes=("fusion",), epochs=25, seed=0)
     meta = written["fusion"]
     for key in ("seed", "epochs", "data", "metrics", "git_revision", "cpu", "classifier"):
