@@ -27,39 +27,39 @@ operators:
       image_info: {source: us/image_info, lag_ms: 100}
       image: {source: us/image, lag_ms: 100}
       tick: timer/hz/100
-    start_timeout_s: 60
+    start_timeout_s: 180
   - id: robot
     use: simrig.ops.robot_rig:RobotRig
     inputs:
       command: planner/command
       tick: timer/hz/100
-    start_timeout_s: 60
+    start_timeout_s: 180
   - id: us
     use: operators.guidance.emulator:GuidanceUsEmulator
     inputs:
       probe_pose: robot/probe_pose
       wrench: robot/wrench
       frame_tick: timer/hz/13      # the seed's frame rate
-    start_timeout_s: 60
+    start_timeout_s: 180
   - id: classifier
     use: operators.guidance.classifier:TransverseVertebraClassifier
     config: {precision: int8}   # as spine_scan.yaml; sagittal frames passed over (operators/guidance/classifier.py)
     inputs:
       image_info: us/image_info
       image: us/image
-    start_timeout_s: 60
+    start_timeout_s: 180
   - id: facets
     use: operators.guidance.facet_ops:FacetFrameClassifier
     inputs:
       image_info: us/image_info
       image: us/image
-    start_timeout_s: 60
+    start_timeout_s: 180
   - id: summary
     use: operators.guidance.summary:GuidanceSummary
     inputs:
       probe_pose: robot/probe_pose
       stage: planner/stage
       facet: facets/probability
-    start_timeout_s: 60
+    start_timeout_s: 180
 record:
   path: recordings/{flow}-{seed}.mcap
