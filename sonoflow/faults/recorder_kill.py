@@ -1,15 +1,17 @@
 """SIGKILL the recorder mid-run, once per run: how much does ``sonoflow recover`` get back?
 
-The recorder finishes a chunk by size or by age (50 ms of receive time), so a killed recorder
-should lose at most the open chunk. A session of our own subscribes to the source's key beside the
-recorder; at the kill (after a seeded random number of messages) the newest stamp it has seen is
-what the recording could at best hold. ``sonoflow recover`` (the real command) rewrites the cut
-file; the loss is that stamp minus the newest recovered one, in ms of stamps.
+The recorder finishes a chunk by size or by age (50 ms of receive time) and writes every sample to
+its side journal as it arrives, so a killed recorder should lose only what had not reached it. A
+session of our own subscribes to the source's key beside the recorder; at the kill (after a
+seeded random number of messages) the newest stamp it has seen is what the recording could at best
+hold. ``sonoflow recover`` (the real command) rewrites the cut file; the loss is that stamp minus
+the newest recovered one, in ms of stamps.
 
 Where a loss comes from: ``unsaved`` is the wall time from the newest saved message's receive time
 (its MCAP log time, stamped in the recorder's Zenoh callback) to the kill. The open chunk accounts
 for at most the age limit of it; anything beyond is the writer's backlog (received, queued, not yet
-written). ``loss - unsaved`` is what had not reached the recorder's callback at all (delivery lag).
+written). The recorder's side journal (mcapio.Journal) holds both, and ``recover`` merges it;
+"from the journal" counts the messages only it had.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def run(profile: str = "quick") -> ScenarioResult:
     lost_ms: list[float] = []
     lost_messages: list[int] = []
     unsaved_ms: list[float] = []
+    from_journal: list[float] = []
     recovered_runs = 0
     for index in range(kills):
         outcome = _one_run(index, int(rng.integers(150, 600)), result.problems)
@@ -62,6 +65,7 @@ def run(profile: str = "quick") -> ScenarioResult:
             lost_ms.append(outcome[0])
             lost_messages.append(outcome[1])
             unsaved_ms.append(outcome[2])
+            from_journal.append(float(outcome[3]))
     worst = max(lost_ms, default=float("nan"))
     result.figures = {
         "runs": kills,
@@ -71,6 +75,7 @@ def run(profile: str = "quick") -> ScenarioResult:
         "lost max (messages on the 250 Hz key)": max(lost_messages, default=0),
         "unsaved at the kill median (ms wall)": round(percentile(unsaved_ms, 0.5), 1),
         "unsaved at the kill max (ms wall)": round(max(unsaved_ms, default=float("nan")), 1),
+        "from the journal median (messages on the 250 Hz key)": round(percentile(from_journal, 0.5), 1),
         "lost per run (ms)": " ".join(f"{v:.0f}" for v in lost_ms),
         "unsaved per run (ms)": " ".join(f"{v:.0f}" for v in unsaved_ms),
         f"target loss ≤ {LOSS_TARGET_MS:g} ms": f"{'pass' if worst <= LOSS_TARGET_MS else 'FAIL'} (max {worst:.1f} ms)",
@@ -81,11 +86,11 @@ def run(profile: str = "quick") -> ScenarioResult:
     return result
 
 
-def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[float, int, float] | None:
-    """One flow, one kill; (ms of stamps lost, messages lost, ms of wall time unsaved at the kill)
-    or None with a problem noted."""
+def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[float, int, float, int] | None:
+    """One flow, one kill; (ms of stamps lost, messages lost, ms of wall time unsaved at the kill,
+    messages of the key only the journal had) or None with a problem noted."""
     from sonoflow.errors import SonoflowError
-    from sonoflow.mcapio import read_recording
+    from sonoflow.mcapio import journal_paths, read_recording
     from sonoflow.messages import stamp_ns_from_cdr
 
     name = f"faultrec{os.getpid()}x{index}"
@@ -112,8 +117,12 @@ def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[floa
         if code == 0 or "[_recorder] failed (exit code -9)" not in log:
             problems.append(f"run {index + 1}: the launcher did not report the killed recorder (exit {code})")
         try:
-            if read_recording(rec).complete:
+            cut = read_recording(rec)
+            if cut.complete:
                 problems.append(f"run {index + 1}: the cut file claims to be complete")
+            if not journal_paths(rec):
+                problems.append(f"run {index + 1}: no journal beside the cut file")
+            in_chunks = sum(1 for _ in cut.messages(keys=[key]))
             out = subprocess.run(sonoflow_argv("recover", str(rec), "--out", str(fixed)), cwd=REPO,
                                  capture_output=True, text=True, timeout=120, check=False)
             if out.returncode != 0:
@@ -134,5 +143,6 @@ def _one_run(index: int, after_messages: int, problems: list[str]) -> tuple[floa
             problems.append(f"run {index + 1}: the last message seen has no stamp")
             return None
         unsaved_ms = (kill_ns - max(m.log_time_ns for m in saved)) / 1e6
-        return max(0.0, (last_seen_ns - max(stamps)) / 1e6), max(0, seen_count - len(stamps)), unsaved_ms
+        return (max(0.0, (last_seen_ns - max(stamps)) / 1e6), max(0, seen_count - len(stamps)), unsaved_ms,
+                len(saved) - in_chunks)
 
