@@ -151,7 +151,7 @@ def figure(maps: list[RealBoneMap], out: Path | str) -> Path:
     import cv2
 
     rows: list[Any] = []
-    height = 300
+    height = 240
     for m in maps:
         scale = height / m.image.shape[0]
         size = (round(m.image.shape[1] * scale), height)
@@ -172,6 +172,6 @@ def figure(maps: list[RealBoneMap], out: Path | str) -> Path:
     img = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows])
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), img):
+    if not cv2.imwrite(str(out), img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise OSError(f"could not write {out}")
     return out
