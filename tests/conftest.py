@@ -56,6 +56,20 @@ def rig_sweep_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return rec
 
 
+#: The demo flow that tests only read (tests/integration/test_demo_flow.py, test_shm_flow.py).
+DEMO_SHORT = ("--set", "source.duration_s=1.5")
+
+
+@pytest.fixture(scope="session")
+def demo_recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """flows/demo.yaml with :data:`DEMO_SHORT` (shared memory on, its default), recorded once per
+    session with its launcher log: the same run was started by both modules that read it."""
+    rec = tmp_path_factory.mktemp("demo") / "demo.mcap"
+    result = run_cli("run", "flows/demo.yaml", *DEMO_SHORT, "--record", str(rec))
+    assert result.returncode == 0, result.stderr
+    return rec, result.stderr
+
+
 _STARTS_PROCESSES = ("run_cli(", "sonoflow_cmd(", "subprocess.Popen(", "RobotSim(")
 
 

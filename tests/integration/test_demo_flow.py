@@ -7,20 +7,18 @@ from pathlib import Path
 import pytest
 
 from sonoflow.mcapio import read_recording, summarize
-from tests.conftest import payloads_by_key, run_cli
+from tests.conftest import DEMO_SHORT, payloads_by_key, run_cli
 
-SHORT = ("--set", "source.duration_s=1.5")
+SHORT = DEMO_SHORT
 
 
 @pytest.fixture(scope="module")
-def two_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
-    tmp = tmp_path_factory.mktemp("demo")
-    a, b = tmp / "a.mcap", tmp / "b.mcap"
-    first = run_cli("run", "flows/demo.yaml", *SHORT, "--record", str(a))
-    assert first.returncode == 0, first.stderr
+def two_runs(demo_recording: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
+    a, log = demo_recording  # tests/conftest.py: the first run, shared with test_shm_flow.py
+    b = tmp_path_factory.mktemp("demo") / "b.mcap"
     second = run_cli("run", "flows/demo.yaml", *SHORT, "--record", str(b))
     assert second.returncode == 0, second.stderr
-    return a, b, first.stderr
+    return a, b, log
 
 
 def test_run_ends_by_itself_and_reports_each_operator(two_runs: tuple[Path, Path, str]) -> None:

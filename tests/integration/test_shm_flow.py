@@ -10,17 +10,15 @@ import pytest
 
 from sonoflow.mcapio import read_recording
 from sonoflow.shm import SHM_METADATA
-from tests.conftest import REPO, payloads_by_key, run_cli
+from tests.conftest import DEMO_SHORT, REPO, payloads_by_key, run_cli
 
 pytestmark = pytest.mark.slow
-SHORT = ("--set", "source.duration_s=1.5")
+SHORT = DEMO_SHORT
 
 
-def run_demo(tmp: Path, name: str, shm_block: str | None) -> tuple[Path, str]:
-    flow = REPO / "flows" / "demo.yaml"
-    if shm_block is not None:
-        flow = tmp / f"demo-{name}.yaml"
-        flow.write_text((REPO / "flows" / "demo.yaml").read_text() + shm_block + "\n")
+def run_demo(tmp: Path, name: str, shm_block: str) -> tuple[Path, str]:
+    flow = tmp / f"demo-{name}.yaml"
+    flow.write_text((REPO / "flows" / "demo.yaml").read_text() + shm_block + "\n")
     out = tmp / f"{name}.mcap"
     done = run_cli("run", str(flow), *SHORT, "--record", str(out))
     assert done.returncode == 0, done.stderr
@@ -28,10 +26,11 @@ def run_demo(tmp: Path, name: str, shm_block: str | None) -> tuple[Path, str]:
 
 
 @pytest.fixture(scope="module")
-def logged_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, str]]:
+def logged_runs(demo_recording: tuple[Path, str],
+                tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, str]]:
     tmp = tmp_path_factory.mktemp("shm")
     return {
-        "shm": run_demo(tmp, "shm", None),
+        "shm": demo_recording,  # tests/conftest.py: flows/demo.yaml as it is, shared with test_demo_flow.py
         "copy": run_demo(tmp, "copy", "shm: {enabled: false}"),
         "tiny": run_demo(tmp, "tiny", "shm: {pool_bytes: 131072}"),  # smaller than one frame
     }
