@@ -481,7 +481,8 @@ def build_parser(*, package_commands: bool = True) -> argparse.ArgumentParser:
     p = sub.add_parser("doctor", help="inject faults into small flows and print how the rig reacted (Markdown)")
     p.add_argument("--profile", choices=["quick", "full"], default="quick",
                    help="quick: a few injections per scenario; full: the counts of issue 13")
-    p.add_argument("--only", metavar="NAME", help="run one scenario, e.g. operator-kill")
+    p.add_argument("--only", metavar="NAMES",
+                   help="run only these scenarios, comma-separated, e.g. operator-stop,commander-kill")
     p.set_defaults(func=cmd_doctor)
 
     if package_commands:
