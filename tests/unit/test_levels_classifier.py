@@ -192,12 +192,13 @@ def test_shipped_weights_have_a_current_int8_calibration() -> None:
 
 
 def test_a_tiny_retraining_learns(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Three subjects' short sweeps at 64 x 64; trained on two, scored on the third: well above chance."""
+    """Three subjects' short sweeps at 32 x 32 (the rig's frames resized smaller: a quarter of the pixels
+    of 64 x 64 to train on); trained on two, scored on the third: well above chance."""
     from operators.levels.dataset import DATASET_I, CohortPlan, GeneratorSettings, generate_cohort
     from operators.levels.train import TrainConfig, train_and_save
 
     root = tmp_path_factory.mktemp("cohort")
-    plan = CohortPlan((1000, 1001), (2000,), DATASET_I, DATASET_I, GeneratorSettings(size=64, max_length_m=0.08))
+    plan = CohortPlan((1000, 1001), (2000,), DATASET_I, DATASET_I, GeneratorSettings(size=32, max_length_m=0.08))
     generate_cohort(root, plan, jobs=2)
     out = root / "w.pt"
     cfg = TrainConfig(epochs=6, batch_size=16, threads=1, val_fraction=0.0)
