@@ -113,3 +113,52 @@ def test_a_sweep_without_facet_frames_is_a_miss_with_its_reason(trained: tuple[P
     sweep = next(iter(load_subject(data / entry["file"]).sweeps.values()))
     result = score_sweep(sweep, np.zeros(len(sweep.frames)), entry["seed"], entry["bmi"], "classifier")
     assert not result.within and "no run of at least 3 frames" in result.reason
+
+
+@pytest.fixture(scope="module")
+def heatmap(trained: tuple[Path, Path, Path]) -> tuple[Path, Path]:
+    data, weights, results = trained
+    heat = results.parent / "w" / "heat.pt"
+    assert sonoflow_main(["train", "facets", "--task", "heatmap", "--data", str(data), "--out", str(heat),
+                          "--quick"]) == 0
+    out = results.parent / "results-heat"
+    assert sonoflow_main(["evaluate", "facets", "--data", str(data), "--weights", str(weights),
+                          "--heatmap-weights", str(heat), "--out", str(out)]) == 0
+    return heat, out
+
+
+def test_heatmap_finds_the_joint_better_than_the_mean_offset(heatmap: tuple[Path, Path]) -> None:
+    from operators.facets.evaluate import LOC_METHODS
+
+    _, out = heatmap
+    with (out / "facets_localisation.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert {r["method"] for r in rows} == set(LOC_METHODS)
+    assert len(rows) == len(LOC_METHODS) * 2 * 4
+
+    def in_plane(method: str) -> list[float]:
+        return [float(r["in_plane_mm"]) for r in rows if r["method"] == method and r["in_plane_mm"] != "-"]
+
+    ours, trivial = in_plane("heatmap, true plane"), in_plane("mean offset, true plane")
+    assert len(ours) == len(trivial) == 8
+    assert np.mean(ours) < 0.6 * np.mean(trivial)  # the network reads the joint off the image
+    assert np.mean(ours) < 5.0
+    text = (out / "facets.md").read_text()
+    for method in LOC_METHODS:
+        assert f"| {method} | all |" in text
+
+
+def test_heatmap_metadata_names_seed_data_and_metrics(trained: tuple[Path, Path, Path],
+                                                      heatmap: tuple[Path, Path]) -> None:
+    from operators.facets.dataset import manifest_sha256
+    from operators.facets.heatmap import load_heatmap_model
+
+    data, _, _ = trained
+    heat, _ = heatmap
+    _, meta = load_heatmap_model(heat)
+    assert meta["task"] == "facet-heatmap" and meta["seed"] == 0 and meta["width"] == 8
+    assert meta["data"]["manifest_sha256"] == manifest_sha256(data)
+    assert len(meta["history"]) == 12 and meta["git_revision"]
+    assert meta["metrics"]["val_mean_mm"] == min(h["val_mean_mm"] for h in meta["history"])
+    assert meta["bone_map"]["shadow_offset_m"] == pytest.approx(0.002)
+    assert heat.stat().st_size < 5e6
