@@ -58,6 +58,10 @@ class GuidanceSettings:
     move_time_limit_ns: int = 10_000_000_000
     contact_time_limit_ns: int = 5_000_000_000
     lift_m: float = 0.010
+    descend_above_m: float = 0.003
+    settle_ns: int = 200_000_000
+    """A pose move is done when the probe has stayed within tolerance this long: stopping, not passing
+    through (a probe still falling when the force takes over hits the skin, bounces and loses contact)."""
     contact_ramp_ns: int = 500_000_000
     contact_hold_ns: int = 200_000_000
     retract_time_limit_ns: int = 5_000_000_000
@@ -79,6 +83,7 @@ class _Move:
     quat_xyzw: np.ndarray
     force_n: float
     start_ns: int
+    within_since_ns: int | None = None
 
 
 @dataclass
@@ -264,7 +269,8 @@ class GuidanceCore:
             side = SIDES[self._side_index]
             assert self._sag_cfg is not None
             first = sweep_setpoint(0, self._sag_cfg, self.surface)
-            self._start_move(now_ns, f"descend_{side}", first.position_patient_m + np.array([0.0, 0.0, 0.001]),
+            cfg_above = self.cfg.descend_above_m
+            self._start_move(now_ns, f"descend_{side}", first.position_patient_m + np.array([0.0, 0.0, cfg_above]),
                              first.quat_patient_xyzw, 0.0)
         return command
 
@@ -386,15 +392,19 @@ class GuidanceCore:
         return float(np.linalg.norm(delta[:2] if xy_only else delta))
 
     def _reached(self, *, force_controlled: bool) -> bool:
+        """Within tolerance of the move's goal (xy only under force control), for ``settle_ns``."""
         move = self._move
         if move is None or not self._poses:
             return False
-        if self._distance_m(move, xy_only=force_controlled) > self.cfg.move_tolerance_m:
-            return False
-        rotation = self._poses[-1][2]
+        stamp_ns, _, rotation = self._poses[-1]
         goal = quat_to_matrix(move.quat_xyzw)
         cos = (np.trace(goal.T @ rotation) - 1.0) / 2.0
-        return math.acos(max(-1.0, min(1.0, cos))) <= self.cfg.angle_tolerance_rad
+        within = (self._distance_m(move, xy_only=force_controlled) <= self.cfg.move_tolerance_m
+                  and math.acos(max(-1.0, min(1.0, cos))) <= self.cfg.angle_tolerance_rad)
+        if not within or move.within_since_ns is None:
+            move.within_since_ns = stamp_ns if within else None
+            return within and self.cfg.settle_ns <= 0
+        return stamp_ns - move.within_since_ns >= self.cfg.settle_ns
 
     def _here(self) -> np.ndarray:
         if self._poses:

@@ -148,7 +148,8 @@ def test_contact_ramps_the_force_up_before_the_sweep() -> None:
     assert forces[0] < 0.1 and forces[-1] == pytest.approx(2.0)
     assert np.all(np.diff(forces) >= -1e-12)
     descend = [c for _, s, c in trail if s == "descend_left"]
-    assert all(c.force_n == 0.0 and c.position_m[2] == pytest.approx(0.001) for c in descend[1:])  # [0]: the transit's
+    assert len(descend) >= 20  # the probe settles 0.2 s at the goal before the force takes over
+    assert all(c.force_n == 0.0 and c.position_m[2] == pytest.approx(0.003) for c in descend[1:])  # [0]: the transit's
 
 
 def test_a_hold_of_the_robots_own_ends_the_guidance() -> None:
