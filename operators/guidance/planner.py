@@ -192,13 +192,16 @@ class GuidancePlanner(Operator):
         if core.needs_count and ready is not None and now_ns >= ready:
             yield from self._count(now_ns, ctx)
         command = core.step(now_ns)
-        if command is None:
+        if command is not None:
+            yield "command", self._command(now_ns, command)
+        if core.finished:
+            # The report goes out with the last command, at a tick the robot answers: a replay, which
+            # fires ticks only up to its inputs' last stamp, then reaches it too.
             report = self._report()
             ctx.log.info("guidance %s%s", report["outcome"], f": {report['reason']}" if report["reason"] else "")
             yield "stage", self._status(now_ns, json.dumps(report, sort_keys=True))
             ctx.finish()
             return
-        yield "command", self._command(now_ns, command)
         self._ticks += 1
         if self.core.stage != self._last_stage or self._ticks % ctx.config.stage_every == 0:
             self._last_stage = self.core.stage
