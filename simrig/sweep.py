@@ -109,6 +109,21 @@ def subject_sweep_span_m(start_offset_m: float, tip_y_m: tuple[float, ...] | lis
     return start, end - start
 
 
+def planned_span_m(patient: SubjectSpine, start_offset_mm: float | None,
+                   length_mm: float | None) -> tuple[float, float]:
+    """Start and length (m) of a planner's sweep from its ``start_offset_mm`` and ``length_mm``:
+    no length runs the subject's own span (from its drawn start, past L1); a given length starts on
+    S1 unless an offset is given too."""
+    if start_offset_mm is not None:
+        start_m = start_offset_mm / 1000
+    else:
+        start_m = patient.draw.sweep_start_offset_m if length_mm is None else 0.0
+    if length_mm is None:
+        tips = tuple(v.spinous_y_m for v in patient.vertebrae)
+        return start_m, subject_sweep_span_m(start_m, tips, patient.spacings_m)[1]
+    return start_m, length_mm / 1000
+
+
 @dataclass(frozen=True, eq=False)
 class SweepSetpoint:
     phase: str  # "ramp", "settle", "move", "done"

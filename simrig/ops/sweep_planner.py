@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from simrig.controller import Pose, matrix_to_quat, quat_to_matrix
 from simrig.ops.common import SubjectConfig, pose_msg
-from simrig.sweep import SweepConfig, default_force_n, subject_sweep_span_m, sweep_setpoint
+from simrig.sweep import SweepConfig, default_force_n, planned_span_m, sweep_setpoint
 from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW
 from sonoflow.messages import ProbeCommand, Tick, stamp_ns_of
 from sonoflow.operator import Context, Operator, Yields
@@ -50,15 +50,7 @@ class SweepPlanner(Operator):
         self.patient = cfg.subject.build(ctx.seed)
         force_n = cfg.force_n if cfg.force_n is not None else default_force_n(self.patient.params.bmi)
         sagittal = cfg.orientation == "paramedian_sagittal"
-        if cfg.start_offset_mm is not None:
-            start_m = cfg.start_offset_mm / 1000
-        else:
-            start_m = self.patient.draw.sweep_start_offset_m if cfg.length_mm is None else 0.0
-        if cfg.length_mm is None:
-            tips = tuple(v.spinous_y_m for v in self.patient.vertebrae)
-            length_m = subject_sweep_span_m(start_m, tips, self.patient.spacings_m)[1]
-        else:
-            length_m = cfg.length_mm / 1000
+        start_m, length_m = planned_span_m(self.patient, cfg.start_offset_mm, cfg.length_mm)
         self.sweep = SweepConfig(
             speed_mps=cfg.speed_mm_s / 1000,
             length_m=length_m,
