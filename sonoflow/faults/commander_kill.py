@@ -33,7 +33,6 @@ import numpy as np
 from sonoflow.faults import ScenarioResult
 from sonoflow.faults.operator_stop import (
     CATCH_UP_S,
-    FAULT_SPACING,
     FIRST_FAULT_AFTER,
     SETTLE_MS,
     STALE_AFTER_MS,
@@ -310,10 +309,10 @@ def _measure(workdir: Path, kills: int, analysis_kills: int, problems: list[str]
             raise ScenarioError(f"the planner sent no command: {flow.log()[-2000:]}")
         target = FIRST_FAULT_AFTER
         for index in range(analysis_kills):
-            target += int(rng.integers(*FAULT_SPACING))
-            if not watch.wait(lambda target=target: watch.commands >= target, 60):
-                problems.append(f"analysis kill {index + 1}: the planner stopped commanding at {watch.commands}")
+            next_target = watch.next_fault(target, rng, problems, f"analysis kill {index + 1}")
+            if next_target is None:
                 break
+            target = next_target
             killed = _kill_and_wait(flow, "force", problems, f"analysis kill {index + 1}")
             if killed is None:
                 break
@@ -321,10 +320,10 @@ def _measure(workdir: Path, kills: int, analysis_kills: int, problems: list[str]
             out.analysis_restart_s.append(killed[1])
             target = watch.commands + round(WINDOW_MS / 10)  # the window passes before the next fault
         for index in range(kills):
-            target += int(rng.integers(*FAULT_SPACING))
-            if not watch.wait(lambda target=target: watch.commands >= target, 60):
-                problems.append(f"kill {index + 1}: the planner stopped commanding at {watch.commands}")
+            next_target = watch.next_fault(target, rng, problems, f"kill {index + 1}")
+            if next_target is None:
                 break
+            target = next_target
             killed = _kill_and_wait(flow, "planner", problems, f"kill {index + 1}")
             if killed is None:
                 break

@@ -87,43 +87,40 @@ operators:
     config: {{speed_mm_s: 3, force_n: 8.0}}
     inputs: {{tick: timer/hz/100}}
     late_ticks: skip
-  - id: robot
-    use: simrig.ops.robot_rig:RobotRig
-    config: {{physics_hz: {physics_hz}, tissue: ideal, force_sensor: ideal, retract_after_ms: {retract_ms}}}
-    inputs: {{command: planner/command, tick: timer/hz/{tick_hz}}}
-    start_timeout_s: 60
-"""
-
-WALL_RIG_FLOW = """\
-flow: {name}
-seed: 3
-clock: wall
-operators:
-  - id: planner
-    use: simrig.ops.sweep_planner:SweepPlanner
-    config: {{speed_mm_s: 3, force_n: 8.0}}
-    inputs: {{tick: timer/hz/100}}
-    late_ticks: skip
 {planner_extra}  - id: robot
     use: simrig.ops.robot_rig:RobotRig
     config: {{physics_hz: {physics_hz}, tissue: ideal, force_sensor: ideal}}
-    inputs: {{command: {{source: planner/command, queue_size: {queue}}}, tick: timer/hz/{tick_hz}}}
+    inputs: {{command: {command}, tick: timer/hz/{tick_hz}}}
     start_timeout_s: 60
-{extra}record:
-  path: "recordings/{{flow}}-{{seed}}.mcap"
+{extra}"""
+"""The robot-in-the-loop flow of the scenarios: a slow sweep planner and the robot with its default
+safety timers (80 ms stale, 1 s retract)."""
+
+WALL_RECORD = """\
+record:
+  path: "recordings/{flow}-{seed}.mcap"
   keys: [planner/command, robot/status, robot/wrench]
 """
-"""The wall flows of the robot-in-the-loop scenarios: RIG_FLOW's planner and robot, the robot with its
-default safety timers (80 ms stale, 1 s retract) and a command queue that keeps every command. The
-scenarios record (``--record`` into their private directory) only the keys they read: the
-recorder's CPU is the robot's on a small machine."""
+"""The wall scenarios record (``--record`` into their private directory) only the keys they read:
+the recorder's CPU is the robot's on a small machine."""
+
+
+def rig_flow(name: str, *, clock: str = "wall", command_queue: int | None = None, record: bool = False,
+             planner_extra: str = "", extra: str = "") -> str:
+    """RIG_FLOW for ``name``; ``command_queue``: the robot's command queue (None: the default 256),
+    ``record``: WALL_RECORD's keys; ``planner_extra``: more lines of the planner's entry (a restart
+    policy), ``extra``: more operators."""
+    command = "planner/command" if command_queue is None else \
+        f"{{source: planner/command, queue_size: {command_queue}}}"
+    return RIG_FLOW.format(name=name, clock=clock, planner_extra=planner_extra,
+                           extra=extra + (WALL_RECORD if record else ""),
+                           physics_hz=PHYSICS_HZ, tick_hz=TICK_HZ, command=command)
 
 
 def wall_rig_flow(name: str, *, planner_extra: str = "", extra: str = "") -> str:
-    """WALL_RIG_FLOW for ``name``; ``planner_extra``: more lines of the planner's entry (a restart
-    policy), ``extra``: more operators."""
-    return WALL_RIG_FLOW.format(name=name, planner_extra=planner_extra, extra=extra, physics_hz=PHYSICS_HZ,
-                                tick_hz=TICK_HZ, queue=ROBOT_COMMAND_QUEUE)
+    """The robot-in-the-loop wall scenarios' flow: every command kept (ROBOT_COMMAND_QUEUE), recorded."""
+    return rig_flow(name, command_queue=ROBOT_COMMAND_QUEUE, record=True, planner_extra=planner_extra,
+                    extra=extra)
 
 
 HEALTH_FLOW = """\
@@ -210,6 +207,15 @@ class _RigWatch:
         with self.cond:
             return bool(self.cond.wait_for(predicate, timeout_s))
 
+    def next_fault(self, target: int, rng: np.random.Generator, problems: list[str], label: str) -> int | None:
+        """Wait for the planner's command count to pass ``target`` plus a random spacing; the new
+        target, or None (with a problem named ``label``) when the planner stopped commanding."""
+        target += int(rng.integers(*FAULT_SPACING))
+        if not self.wait(lambda: self.commands >= target, 60):
+            problems.append(f"{label}: the planner stopped commanding at {self.commands}")
+            return None
+        return target
+
     def mode_after(self, after_ns: int, mode: str) -> int | None:
         """The stamp of the robot's first status in ``mode`` stamped at or after ``after_ns``."""
         return next((s for _, s, m, _ in self.modes if s >= after_ns and m == mode), None)
@@ -293,10 +299,10 @@ def _wall(workdir: Path, stops: int, problems: list[str]) -> dict[str, Any]:
             raise ScenarioError("no planner process")
         target = FIRST_FAULT_AFTER
         for index in range(stops):
-            target += int(rng.integers(*FAULT_SPACING))
-            if not watch.wait(lambda target=target: watch.commands >= target, 60):
-                problems.append(f"stop {index + 1}: the planner stopped commanding at {watch.commands}")
+            next_target = watch.next_fault(target, rng, problems, f"stop {index + 1}")
+            if next_target is None:
                 break
+            target = next_target
             os.kill(pid, signal.SIGSTOP)
             try:
                 if not wait_for(lambda: process_state(pid) == "T", 5):
@@ -363,7 +369,7 @@ def _dropped(rec: Path, namespace: str) -> int | str:
 def _sim(workdir: Path, problems: list[str]) -> str:
     """Stop the planner in a sim flow: the robot must say it waits, and name the planner's key."""
     name = f"faultsim{os.getpid()}"
-    text = RIG_FLOW.format(name=name, clock="sim", physics_hz=PHYSICS_HZ, tick_hz=TICK_HZ, retract_ms=1000)
+    text = rig_flow(name, clock="sim")
     with running_flow(workdir, name, text, "--no-record", "--grace", "1") as flow:
         watch = _watch(flow)
         if not watch.wait(lambda: watch.commands >= 50, 90):

@@ -24,7 +24,7 @@ from contextlib import suppress
 from pathlib import Path
 
 from sonoflow.faults import ScenarioResult
-from sonoflow.faults.operator_stop import FORCE_BAND_N, PHYSICS_HZ, RIG_FLOW, TICK_HZ, _watch
+from sonoflow.faults.operator_stop import FORCE_BAND_N, _watch, rig_flow
 from sonoflow.faults.rig import REPO, ScenarioError, running_flow
 
 NAME = "router-kill"
@@ -78,7 +78,7 @@ def run(profile: str = "quick") -> ScenarioResult:
     problems = result.problems
     endpoint = free_loopback_endpoint()
     name = f"faultrouter{os.getpid()}"
-    text = RIG_FLOW.format(name=name, clock="wall", physics_hz=PHYSICS_HZ, tick_hz=TICK_HZ, retract_ms=1000)
+    text = rig_flow(name)
     gone_s: list[float] = []
     back_s: list[float] = []
     resumed_s: list[float] = []
