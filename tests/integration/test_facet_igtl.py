@@ -1,0 +1,156 @@
+"""flows/facet_igtl.yaml: the enhanced facet image and the facet target reach OpenIGTLink peers in other
+processes (raw-socket readers, every message parsed by pyigtl with its CRC checked), with the pixels,
+the placement in the patient frame and the target's position checked against the flow's recording,
+an independent geometry and the simulated patient's joint."""
+
+from __future__ import annotations
+
+import math
+import re
+import socket
+import struct
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sonoflow.messages import array_from_image, stamp_ns_of
+from sonoflow.transport import free_loopback_port
+from tests.conftest import run_cli
+from tests.integration.test_igtl_out_flow import HEADER, _record, _recv_exact, recorded
+
+pytestmark = pytest.mark.slow
+FLOW = "flows/facet_igtl.yaml"
+# 10 mm of the sweep over the seed-3 L5-S1 right joint (y 14.7 mm from the S1 tubercle): 2 s at 5 mm/s.
+SHORT = ("--set", "planner.length_mm=10", "--set", "planner.start_offset_mm=8", "--rate", "max")
+
+
+class Reader(threading.Thread):
+    """A raw-socket OpenIGTLink client (pyigtl parses, CRC checked): connects, retrying until the
+    bridge listens, and reads every message until the bridge closes. No read timeout: on a loaded
+    machine the first facet target can come minutes after the connection."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(daemon=True)
+        self.port = port
+        self.messages: list[dict[str, Any]] = []
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        import pyigtl
+        from pyigtl.messages import CRC64, _igtl_frac_to_nanosec
+
+        try:
+            deadline = time.monotonic() + 300
+            while True:
+                try:
+                    sock = socket.create_connection(("127.0.0.1", self.port), timeout=5)
+                    break
+                except ConnectionRefusedError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.05)
+            sock.settimeout(None)
+            with sock:
+                while head := _recv_exact(sock, HEADER):
+                    fields = pyigtl.MessageBase.parse_header(head)
+                    body = _recv_exact(sock, fields["body_size"])
+                    message = pyigtl.MessageBase.create_message(fields["message_type"])
+                    message.unpack(fields, body)
+                    sec, frac = struct.unpack_from(">II", head, 34)
+                    crc_ok = struct.unpack_from(">Q", head, 50)[0] == CRC64(body)
+                    self.messages.append(_record(message, sec * 1_000_000_000 + _igtl_frac_to_nanosec(frac), crc_ok))
+        except BaseException as exc:  # reported by the fixture
+            self.error = exc
+
+
+@pytest.fixture(scope="module")
+def streamed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict[str, Any]], list[dict[str, Any]], str]:
+    tmp = tmp_path_factory.mktemp("facet_igtl")
+    image_port, target_port = free_loopback_port(), free_loopback_port()
+    rec = tmp / "flow.mcap"
+    readers = [Reader(image_port), Reader(target_port)]
+    for reader in readers:
+        reader.start()
+    result = run_cli("run", FLOW, *SHORT, "--record", str(rec), "--set", f"slicer.port={image_port}",
+                     "--set", f"slicer_target.port={target_port}", timeout=900)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    for reader in readers:
+        reader.join(60)
+        assert not reader.is_alive() and reader.error is None, reader.error
+    return rec, readers[0].messages, readers[1].messages, result.stdout + result.stderr
+
+
+def matrix_mm(pose: Any) -> np.ndarray:
+    o, p = pose.orientation, pose.position
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
+    m[:3, 3] = np.array([p.x, p.y, p.z]) * 1000
+    return m
+
+
+def test_every_enhanced_image_arrives_placed_where_its_frame_was_taken(streamed: tuple) -> None:
+    rec, got, _, output = streamed
+    assert all(m["crc_ok"] for m in got)
+    images = recorded(rec, "facet/enhancer/image")
+    infos = {stamp_ns_of(i): i for i in recorded(rec, "facet/enhancer/image_info")}
+    poses = {stamp_ns_of(p): p for p in recorded(rec, "facet/enhancer/frame_pose")}
+    robot = recorded(rec, "facet/robot/probe_pose")
+    received = [m for m in got if m["device"] == "FacetImage"]
+    assert len(images) >= 20 and len(received) == len(images)
+    transforms = [m for m in got if m["device"] == "ProbeToReference"]
+    assert [m["stamp_ns"] for m in transforms] == sorted(poses)
+    for image, m in zip(images, received, strict=True):
+        stamp_ns = stamp_ns_of(image)
+        assert m["stamp_ns"] == stamp_ns
+        pixels = array_from_image(image)
+        assert m["pixels"].shape == (1, *pixels.shape) and np.array_equal(m["pixels"][0], pixels)
+        # The frame's pose is the robot's newest at or before the frame (what the emulator rendered from)
+        newest = max((p for p in robot if stamp_ns_of(p) <= stamp_ns), key=stamp_ns_of)
+        assert poses[stamp_ns].pose == newest.pose
+        # Placement, computed here: pixel (i, j) of the Cartesian grid at x = (i - (W-1)/2) dx, z = (j + 0.5) dz
+        # in the probe frame, then through the pose.
+        spacing_mm = infos[stamp_ns].axial_spacing_m * 1000
+        rows, cols = pixels.shape
+        world = matrix_mm(newest.pose)
+        for i, j in [(0, 0), (cols - 1, rows - 1), (cols // 3, rows // 2)]:
+            expected = world @ np.array([(i - (cols - 1) / 2) * spacing_mm, 0.0, (j + 0.5) * spacing_mm, 1.0])
+            assert m["matrix"] @ np.array([i, j, 0, 1.0]) == pytest.approx(expected, abs=1e-2)
+    assert re.search(r"offered \d+ FacetImage, \d+ ProbeToReference; sent (\d+)", output)
+
+
+def test_the_facet_target_arrives_and_marks_the_joint_in_its_image(streamed: tuple) -> None:
+    from operators.facets.dataset import joint_centres
+    from simrig.patient import Patient
+
+    rec, got_images, got_targets, _ = streamed
+    targets = recorded(rec, "facet/enhancer/target")
+    received = [m for m in got_targets if m["device"] == "FacetToReference"]
+    assert all(m["crc_ok"] for m in got_targets) and len(targets) >= 5
+    assert [m["stamp_ns"] for m in received] == [stamp_ns_of(t) for t in targets]
+    truth_mm = 1000 * next(j.position_m for j in joint_centres(Patient.from_seed(3))
+                           if j.name == "L5-S1" and j.side == "right")
+    images = {m["stamp_ns"]: m for m in got_images if m["device"] == "FacetImage"}
+    errors = []
+    for target, m in zip(targets, received, strict=True):
+        position_mm = m["matrix"][:3, 3]
+        p = target.pose.position
+        assert position_mm == pytest.approx(np.array([p.x, p.y, p.z]) * 1000, abs=1e-3)
+        errors.append(float(np.linalg.norm(position_mm - truth_mm)))
+        # The target lies in its image's plane and the enhanced image rings it (3 mm: 10 pixels of 0.3 mm)
+        image = images[m["stamp_ns"]]
+        i, j, k, _ = np.linalg.solve(image["matrix"], np.r_[position_mm, 1.0])
+        assert abs(k) < 1e-3
+        pixels = image["pixels"][0]
+        angles = np.linspace(0, 2 * math.pi, 48, endpoint=False)
+        on_ring = []
+        for a in angles:  # a ring pixel within one pixel of each point of the circle
+            r, c = round(j + 10 * math.sin(a)), round(i + 10 * math.cos(a))
+            on_ring.append(bool((pixels[max(0, r - 1):r + 2, max(0, c - 1):c + 2] == 255).any()))
+        assert np.mean(on_ring) > 0.9
+    # The localiser on this sweep's facet frames (the flow's classifier picks them): most within 3 mm of the joint
+    assert float(np.median(errors)) < 3.0, errors
