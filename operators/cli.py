@@ -23,14 +23,16 @@ def cmd_confidence(args: argparse.Namespace) -> int:
     import numpy as np
 
     from operators.confidence import ConfidenceInputError, confidence_map
+    from operators.confidence.pardiso import SolverUnavailable
 
     image = cv2.imread(args.image, cv2.IMREAD_GRAYSCALE)
     if image is None:
         print(f"error: {args.image}: not an image OpenCV can read")
         return 2
     try:
-        conf = confidence_map(image, args.alpha, args.beta, args.gamma, args.sink)
-    except ConfidenceInputError as exc:
+        conf = confidence_map(image, args.alpha, args.beta, args.gamma, args.sink,
+                              method=args.solver, threads=args.threads)
+    except (ConfidenceInputError, SolverUnavailable) as exc:
         print(f"error: {args.image}: {exc}")
         return 1
     out = Path(args.out)
@@ -60,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--beta", type=float, default=90.0, help="edge contrast (default 90)")
     p.add_argument("--gamma", type=float, default=0.05, help="horizontal/diagonal penalty (default 0.05)")
     p.add_argument("--sink", choices=["all", "mid", "min"], default="all", help="sinks on the last row")
+    p.add_argument("--solver", choices=["cholmod", "pardiso"], default="cholmod",
+                   help="cholmod (default) or pardiso (MKL: pip install -e '.[pardiso]')")
+    p.add_argument("--threads", type=int, default=1, help="pardiso's threads (default 1)")
     p.add_argument("--out", required=True, help="MAP.npy (float32) or MAP.png (0-255)")
     p.set_defaults(func=cmd_confidence)
     c = sub.add_parser("compound", help="reconstruct a volume from a PLUS tracked sequence")

@@ -37,13 +37,19 @@ class ConfidenceMapOperator(Operator):
         beta: float = Field(90.0, gt=0, description="edge contrast of the random walk")
         gamma: float = Field(0.05, ge=0, description="penalty on horizontal and diagonal moves")
         sink: Literal["all", "mid", "min"] = "all"
+        solver: Literal["cholmod", "pardiso"] = Field(
+            "cholmod", description="cholmod (bundled with cvxopt, one core) or pardiso (MKL, optional: "
+            "pip install -e '.[pardiso]'); the same map to 1e-6, each byte-reproducible on its own")
+        threads: int = Field(1, ge=1, le=64, description="pardiso's threads per frame (its map's bytes "
+                             "do not depend on it up to 2; cholmod ignores it)")
 
     inputs = {"image": Image}
     outputs = {"confidence": Image}
 
     def setup(self, ctx: Context) -> None:
         cfg = ctx.config
-        self._map = ConfidenceMap(ConfidenceParams(cfg.alpha, cfg.beta, cfg.gamma, cfg.sink))
+        self._map = ConfidenceMap(ConfidenceParams(cfg.alpha, cfg.beta, cfg.gamma, cfg.sink),
+                                  method=cfg.solver, threads=cfg.threads)
         self.skipped = 0
 
     def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:

@@ -18,6 +18,10 @@ METIS, so its own choice is AMD, which on this 8-neighbour grid needs 4.2e8 flop
 separators are exact and need no graph partitioner. The result is exact (a direct
 solve), so there is no tolerance to tune: the beta = 90 weights span 1e-5..1, where iterative
 solvers need residuals of ~1e-7 for an error of 1e-4 (shared/notes/facts.md).
+
+``method="pardiso"`` factors the same matrix in the same ordering with MKL PARDISO (optional:
+pypardiso, see ``pardiso.py``), which can use ``threads`` cores per frame; CHOLMOD stays the
+default, so a flow's maps never depend on what is installed.
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ from scipy.sparse.linalg import splu
 
 F64 = NDArray[np.float64]
 Sink = Literal["all", "mid", "min"]
-Method = Literal["cholmod", "splu"]
+Method = Literal["cholmod", "pardiso", "splu"]
+METHODS = ("cholmod", "pardiso", "splu")
 Ordering = Literal["nd", "amd"]
 
 EDGE_EPS = 1e-5
@@ -90,13 +95,24 @@ class ConfidenceMap:
     factorisation while the image shape and the sink set stay the same."""
 
     def __init__(self, params: ConfidenceParams = ConfidenceParams(), method: Method = "cholmod",
-                 ordering: Ordering = "nd") -> None:
+                 ordering: Ordering = "nd", threads: int = 1) -> None:
+        """``ordering`` "amd" is the solver's own (CHOLMOD: AMD, PARDISO: METIS); ``threads`` is
+        PARDISO's per frame (CHOLMOD here is single-threaded). An uninstalled PARDISO fails here."""
         if ordering not in ("nd", "amd"):
             raise ValueError(f"ordering must be 'nd' (grid nested dissection) or 'amd' (CHOLMOD's own), "
                              f"got {ordering!r}")
+        if method not in METHODS:
+            raise ValueError(f"solver must be one of {', '.join(METHODS)}, got {method!r}")
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        if method == "pardiso":
+            from operators.confidence.pardiso import load_mkl
+
+            load_mkl()
         self.params = params
         self.method = method
         self.ordering = ordering
+        self.threads = threads
         self._key: tuple[tuple[int, int], bytes] | None = None
 
     def __call__(self, image: NDArray[np.generic], sink_mask: NDArray[np.bool_] | None = None) -> NDArray[np.float32]:
@@ -168,6 +184,15 @@ class ConfidenceMap:
         # One gather turns [-w (all edges), degree (all pixels)] into the CSC data of that triangle.
         entry = np.concatenate([self._inner, self._a.size + unknown])
         self._take = entry[self._order]
+        if self.method == "pardiso":
+            from operators.confidence.pardiso import PardisoCholesky
+
+            order = None
+            if self.ordering == "nd":
+                pixel_order = number[grid_nested_dissection(rows, cols)]
+                order = pixel_order[pixel_order >= 0]
+            # The lower triangle's CSC arrays, read as CSR, are the upper triangle PARDISO takes.
+            self._pardiso = PardisoCholesky(ids.indptr, ids.indices, order, self.threads)
         if self.method == "cholmod":
             import cvxopt
             import cvxopt.cholmod as cholmod
@@ -226,7 +251,7 @@ class ConfidenceMap:
         n = img.size
         data = np.concatenate([-w, self._degree(w, img.shape)])[self._take]
         ea, ia, eb, ib = self._rhs_edges
-        rhs = np.bincount(ia, w[ea], self._m) + np.bincount(ib, w[eb], self._m)
+        rhs = np.asarray(np.bincount(ia, w[ea], self._m) + np.bincount(ib, w[eb], self._m), dtype=np.float64)
         if self.method == "cholmod":
             import cvxopt
             import cvxopt.cholmod as cholmod
@@ -236,6 +261,8 @@ class ConfidenceMap:
             b = cvxopt.matrix(rhs)
             cholmod.solve(self._symbolic, b)
             x = np.frombuffer(b, dtype=np.float64)
+        elif self.method == "pardiso":
+            x = self._pardiso.solve(data, rhs)
         else:
             lower = sparse.csc_matrix((data, self._pattern.indices, self._pattern.indptr), shape=(self._m, self._m))
             full = (lower + sparse.tril(lower, -1).T).tocsc()
@@ -248,9 +275,9 @@ class ConfidenceMap:
 
 def confidence_map(image: NDArray[np.generic], alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05,
                    sink: Sink = "all", sink_mask: NDArray[np.bool_] | None = None,
-                   method: Method = "cholmod", ordering: Ordering = "nd") -> NDArray[np.float32]:
+                   method: Method = "cholmod", ordering: Ordering = "nd", threads: int = 1) -> NDArray[np.float32]:
     """One image's confidence map (see ConfidenceMap; use that class for a stream)."""
-    return ConfidenceMap(ConfidenceParams(alpha, beta, gamma, sink), method, ordering)(image, sink_mask)
+    return ConfidenceMap(ConfidenceParams(alpha, beta, gamma, sink), method, ordering, threads)(image, sink_mask)
 
 
 Slices = tuple[tuple[slice, slice], tuple[slice, slice]]
