@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -112,6 +113,21 @@ def scanline_pixel(x_m: F64, z_m: F64, rows: int, cols: int, fan: Fan) -> tuple[
     return row, col
 
 
+@lru_cache(maxsize=8)
+def _remap_tables(fan: Fan, grid: Grid, rows: int, cols: int) -> tuple[NDArray[np.float32], NDArray[np.float32],
+                                                                       NDArray[np.bool_]]:
+    """Where each grid pixel reads the beam-space frame (cv2.remap's maps) and whether it is inside
+    the fan; the same for every frame of a probe mode, so computed once (read-only)."""
+    rr, cc = np.mgrid[0:grid.rows, 0:grid.cols]
+    x, z = grid.xz_m(rr, cc)
+    row, col = scanline_pixel(x, z, rows, cols, fan)
+    inside = (row >= -0.5) & (row <= rows - 0.5) & (col >= -0.5) & (col <= cols - 0.5)
+    tables = (np.clip(col, 0, cols - 1).astype(np.float32), np.clip(row, 0, rows - 1).astype(np.float32), inside)
+    for t in tables:
+        t.flags.writeable = False
+    return tables
+
+
 def scan_convert(frame: NDArray[np.generic], fan: Fan, grid: Grid) -> tuple[F64, NDArray[np.bool_]]:
     """``frame`` (beam space, any resolution of ``fan``) on ``grid``, bilinear; and the mask of the
     grid pixels inside the fan (0 outside)."""
@@ -123,13 +139,8 @@ def scan_convert(frame: NDArray[np.generic], fan: Fan, grid: Grid) -> tuple[F64,
     f64 = f.astype(np.float64)
     if not np.isfinite(f64).all():
         raise EnhancedImageError("frame has NaN or infinite values")
-    rows, cols = f.shape
-    rr, cc = np.mgrid[0:grid.rows, 0:grid.cols]
-    x, z = grid.xz_m(rr, cc)
-    row, col = scanline_pixel(x, z, rows, cols, fan)
-    inside = (row >= -0.5) & (row <= rows - 0.5) & (col >= -0.5) & (col <= cols - 0.5)
-    out = cv2.remap(f64, np.clip(col, 0, cols - 1).astype(np.float32), np.clip(row, 0, rows - 1).astype(np.float32),
-                    interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    map_x, map_y, inside = _remap_tables(fan, grid, int(f.shape[0]), int(f.shape[1]))
+    out = cv2.remap(f64, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return np.where(inside, out, 0.0), inside
 
 
@@ -201,19 +212,22 @@ class EnhancedFrame:
     joint_xz_m: tuple[float, float] | None
 
 
-def enhanced_facet_frame(frame: NDArray[np.generic], bone: F64, heat: F64 | None,
+def enhanced_facet_frame(frame: NDArray[np.generic], bone: F64 | None, heat: F64 | None,
                          joint_xz_m: tuple[float, float] | None, fan: Fan, *, spacing_m: float = 0.0003,
                          region_sigma_m: float = 0.004, region_cutoff: float = 0.05, lift: float = 0.3,
                          boost: float = 0.7, marker_radius_m: float = 0.003) -> EnhancedFrame:
     """One frame end to end: ``frame`` (beam space, uint8 grey), ``bone`` and ``heat`` (beam space of
     the same fan at the localiser's resolution; ``heat`` None: no region, the scan-converted B-mode
-    alone) and the joint's probe-frame (x, z) from the localiser (None: no ring)."""
+    alone, and ``bone`` is not read: it may be None) and the joint's probe-frame (x, z) from the
+    localiser (None: no ring)."""
     grid = Grid.covering(fan, spacing_m)
     bmode, inside = scan_convert(frame, fan, grid)
-    bone_c = np.clip(scan_convert(bone, fan, grid)[0], 0.0, 1.0)
-    if heat is None:
-        region = np.zeros_like(bmode)
+    if heat is None:  # nothing to enhance: the bone map is not needed
+        region = bone_c = np.zeros_like(bmode)
+    elif bone is None:
+        raise EnhancedImageError("a heat map needs the bone probability map of the same frame")
     else:
+        bone_c = np.clip(scan_convert(bone, fan, grid)[0], 0.0, 1.0)
         region = heat_region(scan_convert(heat, fan, grid)[0], spacing_m, sigma_m=region_sigma_m,
                              cutoff=region_cutoff) * inside
     marker = grid.pixel(*joint_xz_m) if joint_xz_m is not None else None

@@ -9,8 +9,8 @@ samples, 20 degrees, 70 mm) with the probe's central beam over the joint at the 
 distance from the midline, rendered with a fixed noise seed; it goes through
 :class:`operators.facets.enhanced_op.FacetEnhancer` by the harness (``use_facet: false``: every
 frame localised), as the flow runs it. Panels: the beam-space frame, its bone probability map (the
-localiser's channel, 64 x 64), the scan-converted B-mode, the enhanced image; a cross marks the
-true joint centre in the last two.
+localiser's channel, 64 x 64), the scan-converted B-mode, the enhanced image (a cross marks the
+true joint centre in these two) and what the enhancement added (scaled to its peak).
 """
 
 from __future__ import annotations
@@ -113,7 +113,8 @@ def make_figure(out: Path, seed: int, joint: str, side: str) -> dict[str, float]
         return np.vstack([band, rgb])
 
     panels = [panel(ex.frame, "beam space", False), panel(bone, "bone probability", False),
-              panel(plain, "scan-converted B-mode", True), panel(enhanced, "enhanced (ring: localiser)", True)]
+              panel(plain, "scan-converted B-mode", True), panel(enhanced, "enhanced (ring: localiser)", True),
+              panel(enhanced.astype(np.float64) - plain, "enhanced - B-mode", False)]
     gap = np.full((panels[0].shape[0], 6, 3), 255, np.uint8)
     row = np.hstack([x for pnl in panels for x in (pnl, gap)][:-1])
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -124,14 +124,15 @@ class FacetEnhancer(Operator):
             return
         rows = int(frame.shape[0])
         fan = Fan.from_half_angle(float(info.aperture_m), float(info.steer_half_angle_deg), float(info.depth_m), rows)
-        channels = input_channels(small, fan.depth_m / self.size, self.bone_params)
-        heat = joint_xz = None
-        if probability >= cfg.min_facet_probability:
+        heat = joint_xz = bone = None
+        if probability >= cfg.min_facet_probability:  # the localiser's input (the bone map is one channel)
+            channels = input_channels(small, fan.depth_m / self.size, self.bone_params)
+            bone = channels[1].astype(np.float64)
             heat, px = self._localise(channels)
             g = FrameGeometry(fan.aperture_m, fan.apex_distance_m, fan.depth_m, rows, self.size)
             x_m, z_m = pixel_to_probe_m(px[0], px[1], g)
             joint_xz = (float(x_m), float(z_m))
-        out = enhanced_facet_frame(frame, channels[1].astype(np.float64), heat, joint_xz, fan,
+        out = enhanced_facet_frame(frame, bone, heat, joint_xz, fan,
                                    spacing_m=cfg.spacing_mm / 1000, region_sigma_m=cfg.region_sigma_mm / 1000,
                                    region_cutoff=cfg.region_cutoff, lift=cfg.lift, boost=cfg.boost,
                                    marker_radius_m=cfg.marker_radius_mm / 1000)
