@@ -14,7 +14,12 @@ true spinous tip) over L5..L1:
   apart, each peak from the start one level; ``benchmarks/bench_rig_baselines.py`` (b)) and the blind
   shadow-box rule (fraction of black pixels in a 3 x 7 mm box at the image centre at one depth,
   depth and threshold fitted on training subjects' frames), its 0/1 per frame taken as the image
-  signal through the same filter and CPD.
+  signal through the same filter and CPD;
+- position baselines that read no signal (``evaluate_prior``): the training population's mean
+  layout from the sweep start, the same stretched between start and end, and a TCN trained on a
+  zero channel (``--tcn`` weights of mode blank);
+- the TCNs, CPD 1 Hz and the position baselines again on the sweeps cut to start (end) a seeded
+  random 0-40 mm later (earlier): a second table, whether a method depends on the sweep's ends.
 
 Plus the classifier on the test frames (accuracy, confusion) beside the box rule and the majority
 class, the 5-fold CV report when one is given, and the scans that fail with why (BMI, force swing,
@@ -38,6 +43,18 @@ from numpy.typing import NDArray
 
 from operators.levels.cpd import cpd_levels
 from operators.levels.dataset import WRENCH_HZ, DatasetError, SweepData, load_manifest, load_subject
+from operators.levels.evaluate_prior import (
+    BLANK_TCN,
+    CROP_MAX_M,
+    NO_SIGNAL,
+    PRIOR_START,
+    PRIOR_STRETCHED,
+    PositionPrior,
+    PriorError,
+    crop,
+    crop_offsets_m,
+    fit_position_prior,
+)
 from operators.levels.force import normalise, process_force
 from operators.levels.labels import (
     SCORED_LEVELS,
@@ -46,17 +63,21 @@ from operators.levels.labels import (
     LevelSegment,
     TruthLevels,
     class_labels,
+    segments_from_classes,
     truth_segments,
 )
 from operators.levels.metrics import LevelScore, score_levels
 from operators.levels.signals import DEFAULT_SPACING_M, SpatialSignals, estimate_levels
 from operators.levels.spatial import resample_along_spine
+from operators.levels.train_tcn import BLANK
 
 FloatArray = NDArray[np.float64]
 
 HEIGHT_GROUPS: tuple[str, ...] = ("<163", "163-183", ">183")
 OVERALL = "overall"
 ABLATION_CUTOFF_HZ = 1.0
+CROP_TAGS: tuple[str, ...] = (f", start cut 0-{CROP_MAX_M * 1e3:.0f} mm", f", end cut 0-{CROP_MAX_M * 1e3:.0f} mm")
+"""Suffixes of the rows scored on the sweeps cut short (the second level table)."""
 BAND_HZ = (0.2, 1.2)
 PEAK_MIN_DISTANCE_M = 0.015
 BLACK_LEVEL = 8
@@ -244,7 +265,16 @@ def swept_levels(truth: TruthLevels, span_m: tuple[float, float]) -> tuple[str, 
     return tuple(lv for lv in SCORED_LEVELS if span_m[0] <= truth.tips_m[VERTEBRAE.index(lv)] <= span_m[1])
 
 
-def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]]) -> tuple[list[ScanScore], dict[str, Any]]:
+def blank_tcn_segments(model: Any, signals: SpatialSignals) -> list[LevelSegment]:
+    """The position-only TCN's levels: its input is a zero channel as long as ``signals``."""
+    from operators.levels.tcn import tcn_classes
+    from operators.levels.train_tcn import mode_input
+
+    return segments_from_classes(tcn_classes(model, mode_input(signals, BLANK)), signals.positions_m)
+
+
+def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]],
+               prior: PositionPrior | None = None) -> tuple[list[ScanScore], dict[str, Any]]:
     """Every method on one scan; the scores and the signals/estimates for the figure."""
     from operators.levels.train_tcn import sweep_signals_of
 
@@ -254,10 +284,21 @@ def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]]) -> tuple
     seed_signals = sweep_signals_of(scan.data, scan.probability)
     levels = swept_levels(scan.truth, sweep_span_m(seed_signals))
 
-    def add(method: str, mode: str, segments: list[LevelSegment], signals: SpatialSignals) -> None:
-        score = score_levels(segments, scan.truth, levels=levels, sweep_m=sweep_span_m(signals))
+    def add(method: str, mode: str, segments: list[LevelSegment], signals: SpatialSignals,
+            scored: tuple[str, ...] = levels) -> None:
+        score = score_levels(segments, scan.truth, levels=scored, sweep_m=sweep_span_m(signals))
         scores.append(ScanScore(scan.subject, scan.sweep, scan.height_m, scan.bmi, method, mode, score))
         plot["estimates"][(method, mode)] = segments
+
+    def signal_free(suffix: str, signals: SpatialSignals, scored: tuple[str, ...]) -> None:
+        """The rows that read no signal: the blank TCN and the position priors."""
+        for model, mode in tcn_models:
+            if mode == BLANK:
+                add(BLANK_TCN + suffix, NO_SIGNAL, blank_tcn_segments(model, signals), signals, scored)
+        if prior is not None:
+            span = sweep_span_m(signals)
+            add(PRIOR_START + suffix, NO_SIGNAL, prior.from_start(span), signals, scored)
+            add(PRIOR_STRETCHED + suffix, NO_SIGNAL, prior.stretched(span), signals, scored)
 
     plot["signals"] = seed_signals
     for mode in ("image", "force", "fusion"):
@@ -266,7 +307,9 @@ def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]]) -> tuple
     for mode in ("image", "force", "fusion"):
         add(f"CPD {ABLATION_CUTOFF_HZ:g} Hz", mode, estimate_levels(fast, method="cpd", mode=mode).segments, fast)
     for model, mode in tcn_models:
-        add("TCN", mode, estimate_levels(seed_signals, method="tcn", mode=mode, model=model).segments, seed_signals)
+        if mode != BLANK:
+            add("TCN", mode, estimate_levels(seed_signals, method="tcn", mode=mode, model=model).segments,
+                seed_signals)
     band = peak_counter_signals(scan.data)
     add("Band-pass peak counter", "force", peak_counter_levels(band), band)
     box = sweep_signals_of(scan.data, scan.box_labels.astype(np.float64))
@@ -276,6 +319,20 @@ def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]]) -> tuple
     for mode in ("image", "fusion"):
         add(f"Blind box rule {ABLATION_CUTOFF_HZ:g} Hz" + (" + force" if mode == "fusion" else ""), mode,
             estimate_levels(box_fast, method="cpd", mode=mode).segments, box_fast)
+    signal_free("", seed_signals, levels)
+    cut_start, cut_end = crop_offsets_m(scan.subject, scan.sweep)
+    plot["crop_m"] = (cut_start, cut_end)
+    for suffix, (a, b) in zip(CROP_TAGS, ((cut_start, 0.0), (0.0, cut_end)), strict=True):
+        cut, cut_fast = crop(seed_signals, start_m=a, end_m=b), crop(fast, start_m=a, end_m=b)
+        scored = swept_levels(scan.truth, sweep_span_m(cut))
+        for mode in ("image", "force", "fusion"):
+            add(f"CPD {ABLATION_CUTOFF_HZ:g} Hz{suffix}", mode,
+                estimate_levels(cut_fast, method="cpd", mode=mode).segments, cut_fast, scored)
+        for model, mode in tcn_models:
+            if mode != BLANK:
+                add(f"TCN{suffix}", mode, estimate_levels(cut, method="tcn", mode=mode, model=model).segments,
+                    cut, scored)
+        signal_free(suffix, cut, scored)
     plot["classes_true"] = class_labels(scan.truth, seed_signals.positions_m)
     return scores, plot
 
@@ -428,15 +485,29 @@ def _pick_sweeps(names: Sequence[str], prefixes: Sequence[str] | None) -> list[s
     return chosen or list(names)
 
 
-def _box_training(root: Path, entries: Sequence[dict[str, Any]], depth_m: float) -> BlindBox:
+def _training_fits(root: Path, entries: Sequence[dict[str, Any]], box_entries: int | None, depth_m: float,
+                   sweep_prefixes: Sequence[str] | None) -> tuple[BlindBox, PositionPrior]:
+    """The blind box rule (on every sweep of the first ``box_entries`` training subjects, all when
+    None) and the position prior (on the sweeps the test scores, with their spans on the grid the
+    methods read: force and frames aligned, as ``score_scan`` has them); each subject read once."""
+    from operators.levels.train_tcn import sweep_signals_of
+
     fractions, labels = [], []
-    for e in entries:
+    samples = []
+    for k, e in enumerate(entries):
         subject = load_subject(root / e["file"])
-        for sweep in subject.sweeps.values():
-            fractions.append(blind_box_fractions(sweep.frames, depth_m=depth_m,
-                                                 aperture_m=float(sweep.info["probe"]["aperture_m"])))
-            labels.append(sweep.frame_label)
-    return fit_blind_box(np.concatenate(fractions), np.concatenate(labels))
+        if box_entries is None or k < box_entries:
+            for sweep in subject.sweeps.values():
+                fractions.append(blind_box_fractions(sweep.frames, depth_m=depth_m,
+                                                     aperture_m=float(sweep.info["probe"]["aperture_m"])))
+                labels.append(sweep.frame_label)
+        truth = TruthLevels.from_ground_truth(subject.ground_truth)
+        for name in _pick_sweeps(list(subject.sweeps), sweep_prefixes):
+            sweep = subject.sweeps[name]
+            signals = sweep_signals_of(sweep, np.zeros(len(sweep.frame_stamp_ns)))
+            if signals.size > 1:
+                samples.append((truth, sweep_span_m(signals)))
+    return fit_blind_box(np.concatenate(fractions), np.concatenate(labels)), fit_position_prior(samples)
 
 
 def _cv_reports(paths: Sequence[Path]) -> list[dict[str, Any]]:
@@ -485,9 +556,13 @@ def evaluate(root: Path, classifier_path: Path, out: Path, *, tcn_paths: Sequenc
     leaked = sorted(seen & {int(e["seed"]) for e in test})
     if leaked:
         raise EvaluationError(f"test subjects {leaked} were seen in training by the classifier or a TCN")
-    box = _box_training(root, train[:box_subjects] if box_subjects else train, depth_m)
+    box, prior = _training_fits(root, train, box_subjects or None, depth_m, sweep_prefixes)
     say(f"blind box: top {box.depth_m * 1e3:.0f} mm, threshold {box.threshold:.3f}, training accuracy "
         f"{box.train_accuracy:.3f}")
+    say(f"position prior on {prior.sweeps} training sweeps: start {prior.start_from_s1_m[0] * 1e3:+.1f} "
+        f"(std {prior.start_from_s1_m[1] * 1e3:.1f}) mm from S1, end {prior.end_from_top_gap_m[0] * 1e3:+.1f} "
+        f"(std {prior.end_from_top_gap_m[1] * 1e3:.1f}) mm from the T12-L1 gap, spacing "
+        + ", ".join(f"{d * 1e3:.1f}" for d in prior.spacing_m) + " mm")
     out.mkdir(parents=True, exist_ok=True)
     scans: list[ScanScore] = []
     conditions: list[dict[str, Any]] = []
@@ -507,9 +582,10 @@ def evaluate(root: Path, classifier_path: Path, out: Path, *, tcn_paths: Sequenc
             frame_labels.append(sweep.frame_label)
             frame_pred.append((p >= 0.5).astype(np.int64))
             box_pred.append(scan.box_labels)
-            got, plot = score_scan(scan, [(m, mode) for m, mode, _ in tcns])
+            got, plot = score_scan(scan, [(m, mode) for m, mode, _ in tcns], prior)
             scans.extend(got)
             cond = scan_conditions(scan)
+            cond["crop_start_mm"], cond["crop_end_mm"] = (round(v * 1e3, 1) for v in plot["crop_m"])
             cond["results"] = {f"{s.method} {s.mode}": round(s.score.fraction_correct, 2) for s in got}
             conditions.append(cond)
             worst = int(np.argmin(sweep.frame_coupled))
@@ -544,6 +620,7 @@ def evaluate(root: Path, classifier_path: Path, out: Path, *, tcn_paths: Sequenc
                  "sweeps": sorted({s.sweep for s in scans}), "scans": len(conditions)},
         "classifier": classifier_result, "blind_box": box_result, "majority_class": majority,
         "cross_validation": _cv_reports(cv_paths), "tcn": [p for _, _, p in tcns],
+        "position_prior": prior.to_dict(), "crop_max_mm": CROP_MAX_M * 1e3,
         "levels": rows, "conditions": conditions, "failing": failing, "figures": figure_files,
         "cpu": cpu_model(), "threads": threads, "wall_s": round(time.perf_counter() - start, 1),
     }
@@ -573,10 +650,22 @@ def markdown(result: dict[str, Any]) -> list[str]:
                          f"(shadow-box rule {r['baseline_mean']:.3f}), confusion {r['confusion']}")
     else:
         lines.append("5-fold cross-validation per architecture: not run for this evaluation (no `--cv` report).")
+    full = [r for r in result["levels"] if not r["method"].endswith(CROP_TAGS)]
+    cut = [r for r in result["levels"] if r["method"].endswith(CROP_TAGS)]
+    pp = result["position_prior"]
     lines += ["", "## Levels (Table 6.4): fraction of L5..L1 right (IoU > 0.5), (scans); distance mm mean (std)",
-              "", *level_table_markdown(result["levels"]), "",
+              "", *level_table_markdown(full), "",
               "Distance: over the levels predicted at all. 'scans all right': fraction of scans with every scored "
-              "level right (L5..L1 for a sweep past L1; a shorter sweep: the levels it passed).",
+              "level right (L5..L1 for a sweep past L1; a shorter sweep: the levels it passed).", "",
+              f"Signals 'none': the position baselines read no signal, only where the sweep starts and ends. Fitted "
+              f"on {pp['sweeps']} training sweeps: the sweep starts {pp['start_from_s1_mm'][0]:+.1f} (std "
+              f"{pp['start_from_s1_mm'][1]:.1f}) mm from S1's tip and ends {pp['end_from_top_gap_mm'][0]:+.1f} (std "
+              f"{pp['end_from_top_gap_mm'][1]:.1f}) mm past the middle of the T12-L1 gap; mean spacing S1-L5 .. L2-L1 "
+              + ", ".join(f"{d:.1f}" for d in pp["spacing_mm"]) + " mm.",
+              "", f"## The same on sweeps cut short (0-{result['crop_max_mm']:.0f} mm, seeded per scan)", "",
+              "Each scan's signals without a seeded random 0-40 mm at the start (or at the end), the force "
+              "normalised again over what is left; scored on the levels whose tip is still inside.", "",
+              *level_table_markdown(cut),
               "", "## Failing scans (seed Fig. 6.9)", ""]
     if not result["failing"]:
         lines.append("No scan failed CPD force, CPD fusion or TCN fusion.")
@@ -603,7 +692,7 @@ def run_evaluation(args: argparse.Namespace) -> int:
                           box_subjects=2 if quick else None, figures=1 if quick else args.figures,
                           cv_paths=[Path(p) for p in args.cv or ()], threads=args.threads,
                           progress=lambda line: print(line, flush=True))
-    except (DatasetError, EvaluationError, ClassifierError, TcnError) as exc:
+    except (DatasetError, EvaluationError, PriorError, ClassifierError, TcnError) as exc:
         print(f"error: {exc}")
         return 2
     print("\n".join(markdown(result)))

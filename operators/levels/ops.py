@@ -430,7 +430,8 @@ class LevelFusion(Operator):
         model_config = ConfigDict(frozen=True, extra="forbid")
         method: Literal["cpd", "tcn"] = "cpd"
         signals: Literal["image", "force", "fusion"] = "fusion"
-        weights: str | None = Field(None, description="MS-TCN weights (with their JSON beside); method tcn")
+        weights: str | None = Field(None, description="MS-TCN weights (with their JSON beside); method tcn "
+                                                       "(None: the shipped operators/levels/weights/tcn-SIGNALS.pt)")
         torch_threads: int = Field(1, ge=1, description="method tcn: torch's threads in this operator's process (on "
                                                          "2 shared cores, 2 threads ran 20-40x slower than 1)")
         threshold: float = Field(THRESHOLD, gt=0, description="CPD amplitude threshold")
@@ -447,9 +448,7 @@ class LevelFusion(Operator):
         acceleration_std_mps2: float = Field(0.01, ge=0, description="Kalman: how fast a level may drift")
 
         @model_validator(mode="after")
-        def _weights_for_tcn(self) -> LevelFusion.Config:
-            if self.method == "tcn" and not self.weights:
-                raise ValueError("method tcn needs weights (a file written by operators.levels.tcn.save_tcn)")
+        def _known_first_level(self) -> LevelFusion.Config:
             if self.first_level not in VERTEBRAE[1:]:
                 raise ValueError(f"first_level must be one of {', '.join(VERTEBRAE[1:])}")
             return self
@@ -466,12 +465,13 @@ class LevelFusion(Operator):
         if cfg.method == "tcn":
             import torch
 
-            from operators.levels.tcn import load_tcn
+            from operators.levels.tcn import load_tcn, shipped_weights
 
             torch.set_num_threads(cfg.torch_threads)
-            self.model, meta = load_tcn(cfg.weights)
+            weights = cfg.weights or str(shipped_weights(cfg.signals))
+            self.model, meta = load_tcn(weights)
             if meta.get("signals") != cfg.signals:
-                raise ValueError(f"{cfg.weights}: the network reads {meta.get('signals')!r} signals, the config "
+                raise ValueError(f"{weights}: the network reads {meta.get('signals')!r} signals, the config "
                                  f"says {cfg.signals!r}")
         self.trackers: dict[str, ConstantVelocityTracker] = {}
         self.report = _Reporter(ctx, "fusion")

@@ -35,6 +35,12 @@ FloatArray = NDArray[np.float32]
 IntArray = NDArray[np.int64]
 
 FORMAT = "sonoflow-ms-tcn/1"
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+BLANK = "blank"
+"""The position-only mode: one constant zero channel as long as the sweep (what a network learns
+from where it is along the sequence alone, the trivial baseline of ``sonoflow evaluate spine``)."""
+MODE_CHANNELS: dict[str, tuple[str, ...]] = {**SIGNAL_CHANNELS, BLANK: ("zeros",)}
+"""The channels each mode's network reads: the level modes and the position-only baseline."""
 
 
 class TcnError(ValueError):
@@ -243,16 +249,23 @@ def tcn_classes(model: MultiStageTcn, signal: np.ndarray) -> IntArray:
     return np.asarray(np.argmax(tcn_probabilities(model, signal), axis=0), dtype=np.int64)
 
 
+def shipped_weights(signals: str) -> Path:
+    """The shipped network of a mode (``weights/tcn-MODE.pt``, made by ``sonoflow train tcn``): what
+    ``LevelFusion`` loads for ``method: tcn`` without ``weights``."""
+    return WEIGHTS_DIR / f"tcn-{signals}.pt"
+
+
 def save_tcn(model: MultiStageTcn, path: str | Path, *, signals: str,
              metadata: Mapping[str, Any] | None = None) -> Path:
     """Write the weights to ``path`` and the JSON beside it; returns the JSON's path.
 
-    ``signals``: the mode the network reads (a key of ``SIGNAL_CHANNELS``: image, force, fusion).
+    ``signals``: the mode the network reads (a key of ``MODE_CHANNELS``: image, force, fusion, or
+    blank for the position-only baseline).
     """
-    if signals not in SIGNAL_CHANNELS:
-        raise TcnError(f"signals must be one of {', '.join(SIGNAL_CHANNELS)}, got {signals!r}")
-    if len(SIGNAL_CHANNELS[signals]) != model.arch.in_channels:
-        raise TcnError(f"signals {signals!r} has {len(SIGNAL_CHANNELS[signals])} channels, the network reads "
+    if signals not in MODE_CHANNELS:
+        raise TcnError(f"signals must be one of {', '.join(MODE_CHANNELS)}, got {signals!r}")
+    if len(MODE_CHANNELS[signals]) != model.arch.in_channels:
+        raise TcnError(f"signals {signals!r} has {len(MODE_CHANNELS[signals])} channels, the network reads "
                        f"{model.arch.in_channels}")
     weights = Path(path)
     weights.parent.mkdir(parents=True, exist_ok=True)
@@ -262,7 +275,7 @@ def save_tcn(model: MultiStageTcn, path: str | Path, *, signals: str,
         "architecture": asdict(model.arch),
         "classes": list(CLASSES),
         "signals": signals,
-        "channels": list(SIGNAL_CHANNELS[signals]),
+        "channels": list(MODE_CHANNELS[signals]),
         **dict(metadata or {}),
     }
     out = metadata_path(weights)

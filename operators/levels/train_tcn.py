@@ -10,7 +10,9 @@ the training split, by subject (``train.subject_split``); the cohort's test spli
 Seed settings: cross-entropy, Adam at 0.0005, batch 1, 110 epochs (ch. 6.2.7).
 
 The weights go to ``OUT/tcn-MODE.pt`` for each mode (image, force, fusion) with the JSON beside
-(seed, data manifest hash, epochs, validation metrics, git revision, CPU).
+(seed, data manifest hash, epochs, validation metrics, git revision, CPU). Mode ``blank`` is the
+trivial baseline: the same network, labels and sequence lengths, but its one input channel is all
+zeros, so whatever it gets right it reads from the position along the sequence alone (its ends).
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ from operators.levels.signals import (
 
 Progress = Callable[[str], None]
 MODES: tuple[str, ...] = ("image", "force", "fusion")
+BLANK = "blank"
+"""The position-only mode (``operators.levels.tcn.BLANK``): a zero channel of the sweep's length."""
 
 
 def sweep_signals_of(sweep: SweepData, probability: NDArray[np.float64] | None, *,
@@ -85,7 +89,8 @@ class SweepSignals:
 def cohort_signals(root: Path, seeds: Sequence[int], classifier: Any, input_size: int, *,
                    sweep_prefixes: Sequence[str] | None = None, smooth_cutoff_hz: float = SMOOTH_CUTOFF_HZ,
                    progress: Progress | None = None) -> list[SweepSignals]:
-    """Signals and labels of every sweep of the subjects ``seeds`` (probabilities from ``classifier``)."""
+    """Signals and labels of every sweep of the subjects ``seeds`` (probabilities from ``classifier``;
+    ``None``: a zero probability, for the position-only mode, on the same grid span as a real one)."""
     from operators.levels.classifier import predict
 
     manifest = load_manifest(root)
@@ -100,7 +105,8 @@ def cohort_signals(root: Path, seeds: Sequence[int], classifier: Any, input_size
         for name, sweep in subject.sweeps.items():
             if sweep_prefixes is not None and not name.startswith(tuple(sweep_prefixes)):
                 continue
-            p = predict(classifier, sweep.frames, size=input_size)
+            p = (np.zeros(len(sweep.frame_stamp_ns)) if classifier is None
+                 else predict(classifier, sweep.frames, size=input_size))
             signals = sweep_signals_of(sweep, p, smooth_cutoff_hz=smooth_cutoff_hz)
             out.append(SweepSignals(seed, name, signals, class_labels(truth, signals.positions_m)))
         if progress is not None:
@@ -108,8 +114,15 @@ def cohort_signals(root: Path, seeds: Sequence[int], classifier: Any, input_size
     return out
 
 
+def mode_input(signals: SpatialSignals, mode: str) -> NDArray[np.float32]:
+    """The (C, N) network input of ``mode``: the mode's signals, or for ``blank`` one zero channel."""
+    if mode == BLANK:
+        return np.zeros((1, signals.size), np.float32)
+    return signals.stack(mode)
+
+
 def sequences_of(items: Sequence[SweepSignals], mode: str) -> list[tuple[NDArray[np.float32], NDArray[np.int64]]]:
-    return [(s.signals.stack(mode), s.labels) for s in items if s.signals.size > 0]
+    return [(mode_input(s.signals, mode), s.labels) for s in items if s.signals.size > 0]
 
 
 def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, modes: Sequence[str] = MODES,
@@ -127,9 +140,10 @@ def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, mo
     from sonoflow.procfs import cpu_model
 
     say = progress or (lambda _: None)
-    bad = [m for m in modes if m not in SIGNAL_CHANNELS]
+    bad = [m for m in modes if m not in SIGNAL_CHANNELS and m != BLANK]
     if bad:
-        raise DatasetError(f"unknown modes {bad}; use {', '.join(SIGNAL_CHANNELS)}")
+        raise DatasetError(f"unknown modes {bad}; use {', '.join(SIGNAL_CHANNELS)} or {BLANK}")
+    needs_classifier = any(m != BLANK for m in modes)
     start = time.perf_counter()
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -143,8 +157,9 @@ def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, mo
         size = int(cmeta["input_size"])
         say(f"classifier {cmeta['arch']} at {size}x{size}; {len(train_seeds)} training subjects, "
             f"{len(val_seeds)} validation subjects")
-        train_items = cohort_signals(root, train_seeds, classifier, size, sweep_prefixes=sweep_prefixes, progress=say)
-        val_items = cohort_signals(root, val_seeds, classifier, size, sweep_prefixes=sweep_prefixes, progress=say)
+        reader = classifier if needs_classifier else None  # blank alone: no frame is classified
+        train_items = cohort_signals(root, train_seeds, reader, size, sweep_prefixes=sweep_prefixes, progress=say)
+        val_items = cohort_signals(root, val_seeds, reader, size, sweep_prefixes=sweep_prefixes, progress=say)
         written: dict[str, dict[str, Any]] = {}
         for mode in modes:
             mode_start = time.perf_counter()
@@ -164,7 +179,7 @@ def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, mo
                          "sweeps": list(sweep_prefixes) if sweep_prefixes else "all",
                          "smooth_cutoff_hz": SMOOTH_CUTOFF_HZ, "spacing_m": DEFAULT_SPACING_M},
                 "classifier": {"weights": str(classifier_weights), "sha256": file_sha256(classifier_weights),
-                               "arch": cmeta["arch"]},
+                               "arch": cmeta["arch"], "read": mode != BLANK},
                 "metrics": {"train_accuracy": metrics.train_accuracy,
                             "validation_accuracy": metrics.validation_accuracy[-1]
                             if metrics.validation_accuracy else None,

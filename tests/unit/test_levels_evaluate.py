@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from operators.levels.evaluate import (
+    CROP_TAGS,
     HEIGHT_GROUPS,
     OVERALL,
     EvaluationError,
@@ -148,15 +149,22 @@ def test_quick_evaluation_writes_every_row_and_file(tiny: tuple[Path, Path], tin
     md = (out / "evaluation.md").read_text()
     for row in ("| CPD | image", "| CPD | force", "| CPD | fusion", "| CPD 1 Hz | force", "| TCN | fusion",
                 "| Band-pass peak counter | force", "| Blind box rule | image",
-                "| Blind box rule 1 Hz | image", "| majority class"):
+                "| Blind box rule 1 Hz | image", "| majority class", "| Position prior: start + mean spacing | none",
+                "| Position prior: start and end | none", "| TCN, start cut 0-40 mm | fusion",
+                "| CPD 1 Hz, end cut 0-40 mm | fusion",
+                "| Position prior: start + mean spacing, end cut 0-40 mm | none"):
         assert row in md
     assert "not run" in md  # no cross-validation report given
     with (out / "levels_table.csv").open() as f:
         table = list(csv.DictReader(f))
-    assert len(table) == 12 * 4  # 12 method rows x (3 groups + overall)
+    # 14 method rows on the whole sweeps (12 + the 2 position priors), 2 x 6 on the cut ones (CPD 1 Hz x 3,
+    # TCN fusion, the 2 priors), each x (3 groups + overall)
+    assert len(table) == (14 + 2 * 6) * 4
     with (out / "levels_per_scan.csv").open() as f:
         per_scan = list(csv.DictReader(f))
-    assert len(per_scan) == 12 * 2 * len(SCORED_LEVELS)  # --quick: 2 test subjects
+    whole = [r for r in per_scan if not r["method"].endswith(CROP_TAGS)]
+    assert len(whole) == 14 * 2 * len(SCORED_LEVELS)  # --quick: 2 test subjects
+    assert len(per_scan) > len(whole)
     assert (out / "degraded_frames.png").stat().st_size > 1000
     assert len(list(out.glob("levels_*_*.png"))) == 1
     result = json.loads((out / "evaluation.json").read_text())
