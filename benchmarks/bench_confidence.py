@@ -4,6 +4,10 @@ plain scipy baseline (the same system, ``spsolve`` with its default ordering) an
 symmetric ordering, in one run. Goal: at most 100 ms on 2 cores.
 
 Run from the repository root: ``python benchmarks/bench_confidence.py [--repeats 5] [--size 256]``.
+``--only solvers`` prints just the solver table: CHOLMOD (the default) beside MKL PARDISO (optional,
+pypardiso) at 1 and 2 threads, whole frames (assembly included), alternating, median wall and CPU
+ms and the max error against the exact map (scipy ``spsolve``), with the load average before and
+after; a PARDISO row without its reproducible (CNR) partition shows what reproducibility costs.
 The image is the confidence-map reference (shared/data/confidence_maps/neck_input.png) resized; the
 error column is the max abs difference from the baseline's map. Old and new are timed alternately
 (the machine is shared: a drift in load hits both alike); the table gives the median and the minimum.
@@ -19,6 +23,8 @@ from __future__ import annotations
 import argparse
 import ctypes
 import glob
+import importlib.util
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -34,7 +40,9 @@ from scipy.sparse.linalg import spsolve
 from benchmarks.procfs import cpu_model
 from operators.confidence.core import ConfidenceMap, ConfidenceParams, Ordering
 
-IMAGE = Path(__file__).resolve().parents[2] / "shared" / "data" / "confidence_maps" / "neck_input.png"
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+IMAGE = DATA / "confidence_maps" / "neck_input.png"
+REAL = DATA / "real_us"
 
 
 def baseline(cm: ConfidenceMap, image: np.ndarray) -> np.ndarray:
@@ -139,10 +147,110 @@ def blas_config() -> str:
     return lib.openblas_get_config().decode()
 
 
+def load() -> str:
+    return "load average " + " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
+def solver_table(image: np.ndarray, params: ConfidenceParams, repeats: int, exact: np.ndarray | None) -> None:
+    """CHOLMOD beside PARDISO at 1 and 2 threads: whole frames, called in turn, same run."""
+    maps: dict[str, ConfidenceMap] = {"cholmod (default; one core)": ConfidenceMap(params)}
+    have_pardiso = importlib.util.find_spec("pypardiso") is not None
+    if have_pardiso:
+        from operators.confidence.pardiso import mkl_version
+
+        for threads in (1, 2):
+            maps[f"pardiso, {threads} thread{'s' if threads > 1 else ''}"] = ConfidenceMap(
+                params, "pardiso", threads=threads)
+        no_cnr = ConfidenceMap(params, "pardiso", threads=2)
+        no_cnr(image)
+        from operators.confidence.pardiso import PardisoCholesky
+
+        p = no_cnr._pardiso
+        no_cnr._pardiso = PardisoCholesky(no_cnr._pattern.indptr, no_cnr._pattern.indices, p._perm, 2,
+                                          cnr_threads=0)
+        maps["pardiso, 2 threads, no CNR (bytes follow the thread count)"] = no_cnr
+    for m in maps.values():
+        m(image)  # the first frame of a stream pays the analysis
+    if exact is None:
+        exact = baseline(maps["cholmod (default; one core)"], image)
+    before = load()
+    frames = alternating({k: (lambda m=m: m(image)) for k, m in maps.items()}, repeats)  # type: ignore[misc]
+    after = load()
+    print(f"\nsolvers, {image.shape[0]}x{image.shape[1]} frame (assembly + factorisation + solve), ms, "
+          f"{repeats} frames each, alternating; {before} before, {after} after")
+    if have_pardiso:
+        print(f"MKL: {mkl_version()}")
+    else:
+        print("pypardiso not installed (pip install -e '.[pardiso]'): PARDISO rows left out")
+    print(f"{'solver':62s} {'median':>8s} {'min':>8s} {'CPU med':>8s} {'max err':>9s}")
+    for k, m in maps.items():
+        med, low, cpu = frames[k]
+        print(f"{k:62s} {med:8.1f} {low:8.1f} {cpu:8.1f} {np.abs(m.map64(image) - exact).max():9.1e}")
+    if have_pardiso:
+        med = frames["pardiso, 2 threads"][0]
+        print(f"2-thread pardiso, median {med:.1f} ms: goal 100 ms {'met' if med <= 100 else 'NOT met'} "
+              f"(cholmod {frames['cholmod (default; one core)'][0]:.1f} ms)")
+
+
+def sweep_frames(size: int) -> dict[str, list[np.ndarray]]:
+    """The real PLUS sweeps' frames, cropped to the imaged area and resized to size x size."""
+    from scipy import ndimage
+
+    from operators.plus import read_sequence
+
+    out = {}
+    for name in ("SpinePhantomFreehand.igs.mha", "BoneUltrasound_L14.igs.mha"):
+        frames = read_sequence(REAL / name).frames
+        lit = ndimage.binary_opening(frames.max(axis=0) > 8, structure=np.ones((9, 9), bool))
+        rows, cols = np.flatnonzero(lit.any(axis=1)), np.flatnonzero(lit.any(axis=0))
+        out[name.split(".")[0]] = [cv2.resize(f[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], (size, size),
+                                              interpolation=cv2.INTER_AREA) for f in frames]
+    return out
+
+
+def warm_table(size: int, digits: tuple[int, ...]) -> None:
+    """PARDISO's CG preconditioned by the previous frame's factor (iparm[3]) on real sweeps, beside
+    the exact factorisation per frame (the reference): error, time and how often CG gave up."""
+    params = ConfidenceParams()
+    sweeps = sweep_frames(size)
+    print(f"\nwarm start on real sweeps ({size}x{size}, params {params}), pardiso 1 thread; {load()}")
+    print(f"{'sweep':22s} {'solver':28s} {'median ms':>9s} {'CPU med':>8s} {'max err':>9s} {'CG its':>10s} "
+          f"{'refactored':>10s}")
+    for name, frames in sweeps.items():
+        exact = ConfidenceMap(params, "pardiso")
+        exact(frames[0])
+        ref, t_ex = [], []
+        for f in frames:
+            t, c = time.perf_counter(), time.process_time()
+            ref.append(exact.map64(f))
+            t_ex.append((time.perf_counter() - t, time.process_time() - c))
+        a = np.asarray(t_ex) * 1e3
+        print(f"{name:22s} {'exact (factor every frame)':28s} {np.median(a[:, 0]):9.1f} {np.median(a[:, 1]):8.1f} "
+              f"{0.0:9.1e}")
+        for d in digits:
+            warm = ConfidenceMap(params, "pardiso")
+            warm._cg_digits = d
+            warm(frames[0])
+            errs, ts, its = [], [], []
+            for f, r in zip(frames, ref, strict=True):
+                t, c = time.perf_counter(), time.process_time()
+                got = warm.map64(f)
+                ts.append((time.perf_counter() - t, time.process_time() - c))
+                errs.append(float(np.abs(got - r).max()))
+                its.append(warm._pardiso.last_cg)
+            a = np.asarray(ts) * 1e3
+            ok = [i for i in its if i > 0]
+            print(f"{name:22s} {f'CG on previous factor, 1e-{d}':28s} {np.median(a[:, 0]):9.1f} "
+                  f"{np.median(a[:, 1]):8.1f} {max(errs):9.1e} {np.median(ok) if ok else 0:10.0f} "
+                  f"{sum(i < 0 for i in its):6d}/{len(its)}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--only", choices=["solvers", "warm"], help="just the solver table, or the warm start")
+    ap.add_argument("--digits", type=int, nargs="+", default=[4, 6, 8], help="warm start: CG residual 1e-D")
     args = ap.parse_args()
     import cvxopt
     import cvxopt.cholmod as cholmod
@@ -152,6 +260,14 @@ def main() -> None:
         raise SystemExit(f"cannot read the reference image {IMAGE}")
     image = cv2.resize(raw, (args.size, args.size), interpolation=cv2.INTER_AREA)
     params = ConfidenceParams(2.0, 90.0, 0.03)
+    if args.only == "solvers":
+        print(f"CPU: {cpu_model()} ({os.cpu_count()} logical CPUs)")
+        solver_table(image, params, args.repeats * 2, None)
+        return
+    if args.only == "warm":
+        print(f"CPU: {cpu_model()} ({os.cpu_count()} logical CPUs)")
+        warm_table(args.size, tuple(args.digits))
+        return
     maps = {o: ConfidenceMap(params, ordering=o) for o in ("amd", "nd")}
     for m in maps.values():
         m(image)  # the first frame of a stream pays the symbolic analysis
@@ -203,6 +319,7 @@ def main() -> None:
           f"new {new:.1f} ms")
     print(f"new over old: {old_frame / new:.2f}x (median); over the baseline {t_base / new:.1f}x; "
           f"goal 100 ms: {'met' if new <= 100 else 'NOT met'}")
+    solver_table(image, params, args.repeats * 2, ref)
 
 
 if __name__ == "__main__":

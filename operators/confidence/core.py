@@ -113,6 +113,7 @@ class ConfidenceMap:
         self.method = method
         self.ordering = ordering
         self.threads = threads
+        self._cg_digits = 0  # PARDISO's CG on the previous factor: benchmarks/bench_confidence.py --only warm
         self._key: tuple[tuple[int, int], bytes] | None = None
 
     def __call__(self, image: NDArray[np.generic], sink_mask: NDArray[np.bool_] | None = None) -> NDArray[np.float32]:
@@ -262,7 +263,7 @@ class ConfidenceMap:
             cholmod.solve(self._symbolic, b)
             x = np.frombuffer(b, dtype=np.float64)
         elif self.method == "pardiso":
-            x = self._pardiso.solve(data, rhs)
+            x = self._pardiso.solve(data, rhs, self._cg_digits)
         else:
             lower = sparse.csc_matrix((data, self._pattern.indices, self._pattern.indptr), shape=(self._m, self._m))
             full = (lower + sparse.tril(lower, -1).T).tocsc()

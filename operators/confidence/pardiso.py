@@ -109,20 +109,36 @@ class PardisoCholesky:
         self._b = aligned_zeros(self.n)
         self._x = aligned_zeros(self.n)
         self._alive = False
+        self._factored = False
+        self.last_cg = 0
         self._call(11)
         self._alive = True
         self.nnz_factor = int(iparm[17])
         self.mflops = float(iparm[18])
 
-    def solve(self, values: NDArray[np.float64], rhs: NDArray[np.float64]) -> NDArray[np.float64]:
-        """x with A x = rhs, A the pattern with ``values`` (CSR order); a new array each call."""
+    def solve(self, values: NDArray[np.float64], rhs: NDArray[np.float64], cg_digits: int = 0) -> NDArray[np.float64]:
+        """x with A x = rhs, A the pattern with ``values`` (CSR order); a new array each call.
+
+        ``cg_digits`` > 0: PARDISO's CG preconditioned by the factor it holds (the previous
+        frame's), to a relative residual of 10^-cg_digits; where CG fails PARDISO factors afresh.
+        ``last_cg`` is then PARDISO's iparm[19] (> 0: CG iterations; < 0: failed, refactored)."""
         if values.size != self._indices.size or rhs.size != self.n:
             raise ValueError(f"pardiso: {values.size} values / {rhs.size} rhs for a pattern of "
                              f"{self._indices.size} / {self.n}")
         self._values[:] = values
         self._b[:] = rhs
-        self._call(22)
-        self._call(33)
+        if cg_digits > 0 and self._factored:
+            self._iparm[3] = 10 * cg_digits + 2  # K = 2: CG for SPD
+            try:
+                self._call(23)
+            finally:
+                self._iparm[3] = 0
+            self.last_cg = int(self._iparm[19])
+        else:
+            self._call(22)
+            self._call(33)
+            self._factored = True
+            self.last_cg = 0
         return self._x.copy()
 
     def close(self) -> None:
