@@ -1,8 +1,8 @@
-"""MKL PARDISO (through the ``mkl_rt`` that pypardiso installs) as the confidence map's optional
+"""MKL PARDISO (the ``mkl_rt`` that pypardiso's mkl dependency installs) as the confidence map's optional
 Cholesky: the same reduced Laplacian as the CHOLMOD path, analysed once per shape (phase 11, with
 the grid nested-dissection ordering given as PARDISO's user permutation), then per frame one
 numeric factorisation (phase 22) and one solve (phase 33). pypardiso's own ``PyPardisoSolver`` is
-used only to find and load ``mkl_rt``: its ``solve`` treats the matrix as unsymmetric (mtype 11)
+used at most to find ``mkl_rt``: its ``solve`` treats the matrix as unsymmetric (mtype 11)
 and re-analyses whenever the values change, which would throw away the per-shape analysis.
 
 Determinism: MKL threads are set for each call from the config (``MKL_Set_Num_Threads_Local``, so
@@ -17,6 +17,10 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import glob
+import importlib.util
+import os
+import sys
 from typing import Any
 
 import numpy as np
@@ -46,16 +50,32 @@ def load_mkl() -> Any:
     global _MKL
     if _MKL is None:
         try:
-            import pypardiso
-        except ImportError as exc:
+            spec = importlib.util.find_spec("pypardiso")
+        except ValueError:  # a module set to None in sys.modules: treated as absent
+            spec = None
+        if spec is None or sys.modules.get("pypardiso", spec) is None:
             raise SolverUnavailable(f"solver 'pardiso' needs pypardiso (MKL PARDISO), which is not installed: "
-                                    f"{INSTALL_HINT}") from exc
-        lib = pypardiso.PyPardisoSolver().libmkl
+                                    f"{INSTALL_HINT}")
+        lib = _mkl_rt()
         lib.pardiso.restype = None
         lib.MKL_Set_Num_Threads_Local.restype = ctypes.c_int
         lib.MKL_Set_Num_Threads_Local.argtypes = [ctypes.c_int]
         _MKL = lib
     return _MKL
+
+
+def _mkl_rt() -> Any:
+    """``mkl_rt`` where pip puts it (``<prefix>/lib``), else where pypardiso looks. Importing
+    pypardiso builds a solver, whose ``find_library`` runs ``ldconfig``: about 2 s of a first frame."""
+    path = os.environ.get("PYPARDISO_MKL_RT")
+    if path is None:
+        found = sorted(glob.glob(os.path.join(sys.prefix, "lib", "libmkl_rt.so*")), key=len)
+        path = found[0] if found else None
+    if path is not None:
+        return ctypes.CDLL(path)
+    import pypardiso
+
+    return pypardiso.PyPardisoSolver().libmkl
 
 
 def mkl_version() -> str:
