@@ -14,9 +14,11 @@ from sonoflow.messages import decode
 from tests.conftest import run_cli
 
 pytestmark = pytest.mark.slow
-# A sweep to just past L4 (seed 3: L4's tip at 77 mm), the L4-L5 joint, 24 mm sagittal sweeps at 8 mm/s.
-SHORT = ("--set", "planner.target=L4-L5", "--set", "planner.length_mm=110", "--set", "planner.sagittal_length_mm=24",
-         "--set", "planner.sagittal_speed_mm_s=8", "--rate", "max")
+# A sweep to just past L4 (seed 3: L4's tip at 77 mm) held 0.2 s, the L4-L5 joint, a servo dither at
+# 15 mm/s (a 2.7 s period), 24 mm sagittal sweeps at 10 mm/s (over 30 frames a side at 13 Hz).
+SHORT = ("--set", "planner.target=L4-L5", "--set", "planner.length_mm=110", "--set", "planner.hold_s=0.2",
+         "--set", "planner.dither_speed_mm_s=15", "--set", "planner.sagittal_length_mm=24",
+         "--set", "planner.sagittal_speed_mm_s=10", "--rate", "max")
 ORDER = ["sweep", "count", "return", "servo", "lift_left", "transit_left", "descend_left", "contact_left",
          "sagittal_left", "lift_right", "transit_right", "descend_right", "contact_right", "sagittal_right",
          "retract", "done"]
