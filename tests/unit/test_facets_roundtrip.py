@@ -30,7 +30,11 @@ def one_thread() -> Iterator[None]:
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     root = tmp_path_factory.mktemp("facets-rt")
     data, weights, results = root / "data", root / "w" / "facets.pt", root / "results"
-    assert sonoflow_main(["dataset", "facets", "--subjects", "8", "--seed", "3", "--out", str(data), "--quick"]) == 0
+    # Two worker processes, one subject each: the same files as --jobs 1 (per-subject seeds; every
+    # subject's sha256 compared), the renders are a third to half of this module's time and pytest
+    # leaves the second core idle.
+    assert sonoflow_main(["dataset", "facets", "--subjects", "8", "--seed", "3", "--out", str(data), "--quick",
+                          "--jobs", "2"]) == 0
     assert sonoflow_main(["train", "facets", "--data", str(data), "--out", str(weights), "--quick"]) == 0
     assert sonoflow_main(["evaluate", "facets", "--data", str(data), "--weights", str(weights),
                           "--out", str(results)]) == 0
