@@ -4,9 +4,9 @@ rig sweep over the same simulated duration, in one run.
     python benchmarks/bench_guidance.py [--seed 3] [--skip-baseline]
     python benchmarks/bench_guidance.py --frames-only [--repeats 20]
 
-Method: ``sonoflow run flows/injection_guidance.yaml`` with the integration test's short profile
-(tests/integration/test_guidance_flow.py: target L4-L5, a 110 mm transverse sweep, 24 mm sagittal
-sweeps at 8 mm/s) at ``--rate max``, recorded. Wall s is the command's own (process start to exit,
+Method: ``sonoflow run flows/injection_guidance.yaml`` with docs/guidance.md's short profile
+(target L4-L5, a 110 mm transverse sweep, 24 mm sagittal sweeps at 8 mm/s; the integration test's
+until it was shortened further) at ``--rate max``, recorded. Wall s is the command's own (process start to exit,
 so operator start-up is in it); "flow wall" is the recording's first to last receive time
 (``log_time``), the flow's running part. Simulated s is the summary's ``sim_time_s``. Per stage:
 simulated s from the summary's ``stages``, wall s from the receive times of the first
