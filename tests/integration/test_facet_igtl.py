@@ -7,10 +7,7 @@ from __future__ import annotations
 
 import math
 import re
-import socket
-import struct
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from sonoflow.messages import array_from_image, stamp_ns_of
 from sonoflow.transport import free_loopback_port
 from tests.conftest import run_cli
-from tests.integration.test_igtl_out_flow import HEADER, _record, _recv_exact, recorded
+from tests.integration.test_igtl_out_flow import connect_retrying, read_messages, recorded
 
 pytestmark = pytest.mark.slow
 FLOW = "flows/facet_igtl.yaml"
@@ -41,29 +38,8 @@ class Reader(threading.Thread):
         self.error: BaseException | None = None
 
     def run(self) -> None:
-        import pyigtl
-        from pyigtl.messages import CRC64, _igtl_frac_to_nanosec
-
         try:
-            deadline = time.monotonic() + 300
-            while True:
-                try:
-                    sock = socket.create_connection(("127.0.0.1", self.port), timeout=5)
-                    break
-                except ConnectionRefusedError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.05)
-            sock.settimeout(None)
-            with sock:
-                while head := _recv_exact(sock, HEADER):
-                    fields = pyigtl.MessageBase.parse_header(head)
-                    body = _recv_exact(sock, fields["body_size"])
-                    message = pyigtl.MessageBase.create_message(fields["message_type"])
-                    message.unpack(fields, body)
-                    sec, frac = struct.unpack_from(">II", head, 34)
-                    crc_ok = struct.unpack_from(">Q", head, 50)[0] == CRC64(body)
-                    self.messages.append(_record(message, sec * 1_000_000_000 + _igtl_frac_to_nanosec(frac), crc_ok))
+            read_messages(connect_retrying(self.port, 300, None), self.messages)
         except BaseException as exc:  # reported by the fixture
             self.error = exc
 

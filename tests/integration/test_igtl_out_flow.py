@@ -63,22 +63,25 @@ def _record(message: Any, stamp_ns: int, crc_ok: bool) -> dict[str, Any]:
     return out
 
 
-def read_peer(port: int, out_path: Path) -> None:
-    """A raw-socket OpenIGTLink client: connect (retrying until the bridge listens), read every
-    message until the bridge closes, write them to ``out_path``."""
-    import pyigtl
-    from pyigtl.messages import CRC64, _igtl_frac_to_nanosec
-
-    deadline = time.monotonic() + 60
+def connect_retrying(port: int, wait_s: float, read_timeout_s: float | None) -> socket.socket:
+    """A TCP connection to the bridge on loopback, retried until it listens (at most ``wait_s``)."""
+    deadline = time.monotonic() + wait_s
     while True:
         try:
-            sock = socket.create_connection(("127.0.0.1", port), timeout=60)
-            break
+            sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+            sock.settimeout(read_timeout_s)
+            return sock
         except ConnectionRefusedError:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.02)
-    messages = []
+
+
+def read_messages(sock: socket.socket, messages: list[dict[str, Any]]) -> None:
+    """Every message on ``sock`` (pyigtl parses, CRC checked) into ``messages`` until the bridge closes."""
+    import pyigtl
+    from pyigtl.messages import CRC64, _igtl_frac_to_nanosec
+
     with sock:
         while head := _recv_exact(sock, HEADER):
             fields = pyigtl.MessageBase.parse_header(head)
@@ -88,6 +91,13 @@ def read_peer(port: int, out_path: Path) -> None:
             sec, frac = struct.unpack_from(">II", head, 34)
             crc_ok = struct.unpack_from(">Q", head, 50)[0] == CRC64(body)
             messages.append(_record(message, sec * 1_000_000_000 + _igtl_frac_to_nanosec(frac), crc_ok))
+
+
+def read_peer(port: int, out_path: Path) -> None:
+    """A raw-socket OpenIGTLink client: connect (retrying until the bridge listens), read every
+    message until the bridge closes, write them to ``out_path``."""
+    messages: list[dict[str, Any]] = []
+    read_messages(connect_retrying(port, 60, 60), messages)
     out_path.write_bytes(pickle.dumps(messages))
 
 
