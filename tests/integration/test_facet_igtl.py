@@ -13,12 +13,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from sonoflow.messages import array_from_image, stamp_ns_of
 from sonoflow.transport import free_loopback_port
 from tests.conftest import run_cli
-from tests.integration.test_igtl_out_flow import connect_retrying, read_messages, recorded
+from tests.integration.test_igtl_out_flow import connect_retrying, quat_matrix_mm, read_messages, recorded
 
 pytestmark = pytest.mark.slow
 FLOW = "flows/facet_igtl.yaml"
@@ -61,14 +60,6 @@ def streamed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict[
     return rec, readers[0].messages, readers[1].messages, result.stdout + result.stderr
 
 
-def matrix_mm(pose: Any) -> np.ndarray:
-    o, p = pose.orientation, pose.position
-    m = np.eye(4)
-    m[:3, :3] = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
-    m[:3, 3] = np.array([p.x, p.y, p.z]) * 1000
-    return m
-
-
 def test_every_enhanced_image_arrives_placed_where_its_frame_was_taken(streamed: tuple) -> None:
     rec, got, _, output = streamed
     assert all(m["crc_ok"] for m in got)
@@ -92,7 +83,7 @@ def test_every_enhanced_image_arrives_placed_where_its_frame_was_taken(streamed:
         # in the probe frame, then through the pose.
         spacing_mm = infos[stamp_ns].axial_spacing_m * 1000
         rows, cols = pixels.shape
-        world = matrix_mm(newest.pose)
+        world = quat_matrix_mm(newest.pose)
         for i, j in [(0, 0), (cols - 1, rows - 1), (cols // 3, rows // 2)]:
             expected = world @ np.array([(i - (cols - 1) / 2) * spacing_mm, 0.0, (j + 0.5) * spacing_mm, 1.0])
             assert m["matrix"] @ np.array([i, j, 0, 1.0]) == pytest.approx(expected, abs=1e-2)
