@@ -177,7 +177,11 @@ def simulate_sweep(patient: Any, surface: Any, spec: SweepSpec, session: int,
         ProbeGeometry.linear(n_lines=settings.n_lines, n_samples=settings.n_samples, depth_m=settings.depth_m),
         session_rng)
     noise_rng = np.random.default_rng(np.random.SeedSequence([patient.seed % 2**63, session, 0x4015E]))
-    rig = RigConfig.realistic(settings.sensor, noise_seed=_seed_int(patient.seed, session, 0x5160))
+    # The probe is placed at the sweep's start, as a sonographer places it: started on S1 (the rig's
+    # default) it ramped the force while moving to the start, and every sweep's signals began on S1,
+    # which let a model read the level off the position alone (docs/levels.md, position prior).
+    rig = RigConfig.realistic(settings.sensor, noise_seed=_seed_int(patient.seed, session, 0x5160),
+                              start_patient_xy_m=cfg.start_patient_xy_m)
 
     wrench_t, wrench_f, wrench_p = [], [], []
     frames, frame_t, frame_p, frame_label, frame_level, frame_force, frame_coupled = [], [], [], [], [], [], []
@@ -511,7 +515,8 @@ def generate_cohort(out_dir: Path | str, plan: CohortPlan, *, jobs: int = 1, res
         "settings": asdict(plan.settings),
         "train_sweeps": [asdict(s) for s in plan.train_sweeps],
         "test_sweeps": [asdict(s) for s in plan.test_sweeps],
-        "rig": f"RigConfig.realistic({plan.settings.sensor!r}), breath-hold; UsEmulator session draws",
+        "rig": f"RigConfig.realistic({plan.settings.sensor!r}), probe placed at the sweep's start, breath-hold; "
+               "UsEmulator session draws",
         "subjects": [r["entry"] for r in results],
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")

@@ -193,7 +193,11 @@ def test_shipped_weights_have_a_current_int8_calibration() -> None:
 
 def test_a_tiny_retraining_learns(tmp_path_factory: pytest.TempPathFactory) -> None:
     """Three subjects' short sweeps at 32 x 32 (the rig's frames resized smaller: a quarter of the pixels
-    of 64 x 64 to train on); trained on two, scored on the third: well above chance."""
+    of 64 x 64 to train on); trained on two, scored on the third: well above chance.
+
+    10 epochs: at 6, seed 0 hit an epoch that calls most of the dark test subject's vertebra frames gaps
+    (0.485) once the sweeps began at their drawn start (a few ramp frames changed); seeds 1-3 gave 0.90-0.97,
+    and at 10 epochs seeds 0-2 gave 0.88-0.97."""
     from operators.levels.dataset import DATASET_I, CohortPlan, GeneratorSettings, generate_cohort
     from operators.levels.train import TrainConfig, train_and_save
 
@@ -201,12 +205,12 @@ def test_a_tiny_retraining_learns(tmp_path_factory: pytest.TempPathFactory) -> N
     plan = CohortPlan((1000, 1001), (2000,), DATASET_I, DATASET_I, GeneratorSettings(size=32, max_length_m=0.08))
     generate_cohort(root, plan, jobs=2)
     out = root / "w.pt"
-    cfg = TrainConfig(epochs=6, batch_size=16, threads=1, val_fraction=0.0)
+    cfg = TrainConfig(epochs=10, batch_size=16, threads=1, val_fraction=0.0)
     report = train_and_save(root, out, cfg)
     meta = json.loads(out.with_suffix(".json").read_text())
     test = meta["test"]["classifier"]
     assert meta["data"]["train_subjects"] == [1000, 1001] and meta["data"]["test_subjects"] == [2000]
-    assert len(meta["history"]) == 6 and meta["git_revision"] and meta["cpu"]
+    assert len(meta["history"]) == 10 and meta["git_revision"] and meta["cpu"]
     assert test["frames"] > 40
     assert test["accuracy"] >= 0.75 and test["accuracy"] > test["majority"] + 0.15, report
     assert "shadow-box rule" in report

@@ -75,6 +75,12 @@ def test_sweep_arrays_follow_the_probe_and_the_anatomy(cohorts: tuple[Path, Path
     assert np.all(np.abs(np.diff(sweep.frame_stamp_ns) - 1e9 / 13) <= 1e6)
     assert np.all(np.diff(sweep.wrench_stamp_ns) == 10_000_000)
     assert sweep.wrench_force_n.shape == (len(sweep.wrench_stamp_ns), 3)
+    # the probe is placed at the subject's drawn start, not on S1, and ramps the force there
+    start_m = patient.draw.sweep_start_offset_m
+    assert abs(start_m) > 0.002
+    assert sweep.wrench_position_m[0, 1] == pytest.approx(start_m, abs=0.001)
+    before_move = sweep.wrench_stamp_ns <= sweep.info["move_start_ns"]
+    assert np.ptp(sweep.wrench_position_m[before_move, 1]) < 0.002
     # the probe moves cranially about the sweep length and presses about 2 N once the ramp is over
     moving = sweep.frame_stamp_ns > sweep.info["move_start_ns"]
     assert sweep.frame_position_m[-1, 1] - sweep.frame_position_m[moving][0, 1] == pytest.approx(0.040, abs=0.006)
