@@ -233,12 +233,14 @@ class Launcher:
     # -- main -------------------------------------------------------------------------------------
     def run(self) -> int:
         self.endpoint = self.connect or free_loopback_endpoint()
+        lossless = self.flow.clock == "sim"  # the router forwards: it must not drop a slow consumer's link
         if self.secure is not None:
             self.endpoint = self.connect or f"{self.secure.scheme}/" + self.endpoint.split("/", 1)[1]
-            session = (open_client(self.secure.client_endpoint(self.endpoint, LAUNCHER_ID)) if self.connect
-                       else self.secure.open_router(self.endpoint))
+            session = (open_client(self.secure.client_endpoint(self.endpoint, LAUNCHER_ID), lossless=lossless)
+                       if self.connect else self.secure.open_router(self.endpoint, lossless=lossless))
         else:
-            session = open_client(self.endpoint) if self.connect else open_router(self.endpoint)
+            session = (open_client(self.endpoint, lossless=lossless) if self.connect
+                       else open_router(self.endpoint, lossless=lossless))
         ns = self.flow.namespace
         marker = runtime_file(ns)
         marker.parent.mkdir(parents=True, exist_ok=True)

@@ -616,7 +616,8 @@ def main(argv: list[str] | None = None) -> int:
     if spec is None:
         print(f"flow {flow.name!r} has no operator {args.operator!r}", file=sys.stderr)
         return EXIT_SETUP_FAILED
-    session = open_client(args.connect, shm=flow.shm)  # until it is open, SIGTERM (the launcher's death) just ends us
+    # Until it is open, SIGTERM (the launcher's death) just ends us.
+    session = open_client(args.connect, shm=flow.shm, lossless=flow.clock == "sim")
 
     def on_term(*_: Any) -> None:
         if args.parent_pid and os.getppid() != args.parent_pid:

@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     if not prepare_process(args):
         return 1
     flow = load_flow(args.flow, seed=args.seed, overrides=args.overrides, clock=args.clock)
-    session = open_client(args.connect, shm=flow.shm)
+    session = open_client(args.connect, shm=flow.shm, lossless=flow.clock == "sim")
     chunk_size = flow.record.chunk_size if flow.record else None
     recorder = Recorder(flow, session, Path(args.out), chunk_size=chunk_size, rate=args.rate)
     terminated = threading.Event()

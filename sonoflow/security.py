@@ -48,6 +48,7 @@ import zenoh
 from sonoflow.errors import SonoflowError
 from sonoflow.flow import Flow
 from sonoflow.protocol import RECORDER_ID, ack_key, alive_key, control_key, resend_key, status_key
+from sonoflow.transport import block_wait_config
 
 VIEW_ID = "_view"  # sonoflow.view.VIEW_ID (not imported: that module pulls in the Foxglove server)
 LAUNCHER_ID = "_launcher"
@@ -625,7 +626,7 @@ class SecureLab:
             return password_endpoint(endpoint, self.dir, identity, tls=self.tls)
         return client_endpoint(endpoint, self.dir, identity)
 
-    def router_config(self, listen_endpoint: str) -> zenoh.Config:
+    def router_config(self, listen_endpoint: str, *, lossless: bool = False) -> zenoh.Config:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps("router"))
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -633,6 +634,8 @@ class SecureLab:
         conf.insert_json5("connect/endpoints", "[]")
         conf.insert_json5("transport/link/protocols", json.dumps([self.scheme]))
         conf.insert_json5("transport/link/tx/queue/size/data", "16")  # as transport._config
+        for path, value in block_wait_config(lossless).items():
+            conf.insert_json5(path, value)
         if self.kind == "password":
             dictionary = str((self.dir / DICTIONARY_FILE).resolve())
             conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(dictionary))
@@ -646,12 +649,12 @@ class SecureLab:
             raise SecurityError(f"{self.dir / ACL_FILE}: {_acl_problem(self.acl) or _zenoh_reason(exc)}") from exc
         return conf
 
-    def open_router(self, listen_endpoint: str) -> zenoh.Session:
+    def open_router(self, listen_endpoint: str, *, lossless: bool = False) -> zenoh.Session:
         """The embedded router: TLS with client certificates from the lab CA (or user/password
         over TCP), default-deny ACL."""
         if not listen_endpoint.startswith(f"{self.scheme}/"):
             raise SecurityError(f"{listen_endpoint}: a secure router of this lab listens on {self.scheme}/ only")
-        conf = self.router_config(listen_endpoint)
+        conf = self.router_config(listen_endpoint, lossless=lossless)
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:

@@ -26,6 +26,9 @@ from sonoflow.messages import encode, msgtype_of
 from sonoflow.protocol import Ack, resend_key
 from sonoflow.shm import ShmPool, ShmSettings, session_config
 
+# Zenoh's own log goes to stderr only when asked for (RUST_LOG=zenoh=debug, for instance).
+zenoh.try_init_log_from_env()
+
 ATTACHMENT = struct.Struct("<2sBBIQ")
 """magic b"sf", version, flags, publisher instance (restart count), sequence number."""
 ATTACHMENT_MAGIC = b"sf"
@@ -46,7 +49,27 @@ def free_loopback_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_loopback_port()}"
 
 
-def _config(mode: str, *, listen: list[str], connect: list[str], shm: ShmSettings | None = None) -> zenoh.Config:
+LOSSLESS_BLOCK_WAIT_US = 24 * 3600 * 10**6
+"""Sim time: how long a BLOCK put may wait for room in a link's queue before Zenoh closes the link.
+
+Zenoh's default (5 s) closes it, and drops what was queued on it, when a consumer is that far
+behind; the link then reconnects and nothing says what was lost but a sequence gap (a loaded
+``--rate 1`` sweep lost one bone-mask frame to its recorder that way). In sim time the credit
+protocol already paces every producer to its consumers, so a slow consumer must only slow the
+flow: a day stands for never. Wall time keeps the default: a frozen subscriber of BLOCK traffic
+(end markers, control) must not hold a session forever.
+"""
+
+
+def block_wait_config(lossless: bool) -> dict[str, str]:
+    """Config entries (path -> JSON5) for the BLOCK wait of a session of a sim flow, or none."""
+    if not lossless:
+        return {}
+    return {"transport/link/tx/queue/congestion_control/block/wait_before_close": str(LOSSLESS_BLOCK_WAIT_US)}
+
+
+def _config(mode: str, *, listen: list[str], connect: list[str], shm: ShmSettings | None = None,
+            lossless: bool = False) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -55,17 +78,18 @@ def _config(mode: str, *, listen: list[str], connect: list[str], shm: ShmSetting
     # Two 64 KiB batches (the default) cannot hold one 480 KB frame: a frame plus a burst of small
     # messages then overflows and DROP discards them. Sixteen batches absorb a scheduling hiccup.
     conf.insert_json5("transport/link/tx/queue/size/data", "16")
-    for path, value in session_config(shm).items():  # None: Zenoh's defaults
+    for path, value in {**session_config(shm), **block_wait_config(lossless)}.items():  # None: Zenoh's defaults
         conf.insert_json5(path, value)
     return conf
 
 
-def open_router(listen_endpoint: str, *, shm: ShmSettings | None = None) -> zenoh.Session:
-    """The launcher's embedded router: the only thing that listens."""
-    return zenoh.open(_config("router", listen=[listen_endpoint], connect=[], shm=shm))
+def open_router(listen_endpoint: str, *, shm: ShmSettings | None = None, lossless: bool = False) -> zenoh.Session:
+    """The launcher's embedded router: the only thing that listens. ``lossless``: a sim flow's
+    (``LOSSLESS_BLOCK_WAIT_US``)."""
+    return zenoh.open(_config("router", listen=[listen_endpoint], connect=[], shm=shm, lossless=lossless))
 
 
-def open_client(connect_endpoint: str, *, shm: ShmSettings | None = None) -> zenoh.Session:
+def open_client(connect_endpoint: str, *, shm: ShmSettings | None = None, lossless: bool = False) -> zenoh.Session:
     """An operator's session: a client of one router, listening nowhere. ``shm``: the flow's
     shared-memory settings (None: Zenoh's defaults). An endpoint of a password lab names the
     identity's password file (sonoflow/security.py), read here into the session config."""
@@ -75,7 +99,7 @@ def open_client(connect_endpoint: str, *, shm: ShmSettings | None = None) -> zen
 
         connect_endpoint, password_file = split_password_endpoint(connect_endpoint)
         auth = password_config(password_file) if password_file is not None else {}
-    conf = _config("client", listen=[], connect=[connect_endpoint], shm=shm)
+    conf = _config("client", listen=[], connect=[connect_endpoint], shm=shm, lossless=lossless)
     for name, value in auth.items():
         conf.insert_json5(f"transport/auth/usrpwd/{name}", json.dumps(value))
     # Fail fast when the router is not there instead of retrying forever.

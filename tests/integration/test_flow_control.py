@@ -4,6 +4,11 @@ has ended."""
 
 from __future__ import annotations
 
+import json
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -12,6 +17,7 @@ import pytest
 import zenoh
 
 from sonoflow.protocol import Ack, ack_key, resend_key
+from sonoflow.shm import ShmSettings
 from sonoflow.transport import (
     FlowControl,
     SequencedPublisher,
@@ -169,3 +175,70 @@ def test_while_one_key_waits_the_process_still_re_sends_on_its_other_keys(sessio
     _ack(consumer, "a", KEY, Ack(0, 1, 0))
     thread.join(10.0)
     assert not thread.is_alive() and done == [1]
+
+
+_CONSUMER = """
+import json, os, sys, threading
+from sonoflow.shm import ShmSettings
+from sonoflow.transport import open_client, unpack_attachment
+session = open_client(sys.argv[1], shm=ShmSettings(enabled=False), lossless=sys.argv[2] == "1")
+got, ended = [], threading.Event()
+def on_sample(sample):
+    att = unpack_attachment(sample.attachment.to_bytes())
+    ended.set() if att.end_of_stream else got.append(att.sequence)
+session.declare_subscriber(sys.argv[3], on_sample)
+print("ready", flush=True)
+ended.wait(60)
+print(json.dumps(got), flush=True)
+os._exit(0)
+"""
+
+
+def _stalled_consumer_receives(*, lossless: bool, frames: int = 60, stall_s: float = 7.0) -> list[int]:
+    """Sequences a consumer process gets of ``frames`` 480 KB BLOCK puts while it is stopped for
+    ``stall_s`` (a recorder behind on a loaded machine), all sessions ``lossless`` or not. By copy,
+    as a flow sends frames once its shared-memory pool is exhausted (shared, they queue no bytes)."""
+    endpoint = free_loopback_endpoint()
+    copy = ShmSettings(enabled=False)
+    router = open_router(endpoint, shm=copy, lossless=lossless)
+    producer = open_client(endpoint, shm=copy, lossless=lossless)
+    consumer = subprocess.Popen([sys.executable, "-c", _CONSUMER, endpoint, "1" if lossless else "0", KEY],
+                                stdout=subprocess.PIPE, text=True)
+    try:
+        assert consumer.stdout is not None and consumer.stdout.readline().strip() == "ready"
+        pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": frames}))
+        deadline = time.monotonic() + 10
+        while not pub._publisher.matching_status.matching:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        os.kill(consumer.pid, signal.SIGSTOP)
+        try:
+            frame = bytes(480_000)
+            thread = threading.Thread(target=lambda: [pub.put(frame) for _ in range(frames)], daemon=True)
+            thread.start()
+            thread.join(stall_s)  # it blocks once the links' queues are full
+        finally:
+            os.kill(consumer.pid, signal.SIGCONT)
+        thread.join(30)
+        for _ in range(60):  # again until it arrives: a link Zenoh closed takes a moment to come back
+            pub.end()
+            try:
+                out, _ = consumer.communicate(timeout=1)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        pub.undeclare()
+        return list(json.loads(out))
+    finally:
+        consumer.kill()
+        for s in (producer, router):
+            s.close()
+
+
+@pytest.mark.slow
+def test_in_sim_time_a_consumer_stalled_past_zenohs_block_timeout_loses_nothing() -> None:
+    # Zenoh's own BLOCK timeout (5 s) closes the stalled link and drops what it held; the session
+    # reconnects and the stream goes on with a gap. A sim flow's sessions wait instead.
+    assert _stalled_consumer_receives(lossless=True) == list(range(1, 61))
+    default = _stalled_consumer_receives(lossless=False)
+    assert len(default) < 60, "Zenoh kept a link stalled past its 5 s BLOCK timeout"
