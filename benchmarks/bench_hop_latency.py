@@ -102,7 +102,7 @@ B2B_BLOCK = 25
 NODE_PATHS = ("node", "node (traced)", "node (fixed)")
 LAUNCHED_PATHS = ("sonoflow shm", "sonoflow copy", "sonoflow+malloc", "sonoflow sim")
 RAW_PATHS = ("zenoh", "zenoh tcp", "zenoh shm")
-SHM_ON = ShmSettings.model_validate({})
+SHM_ON = ShmSettings.model_validate({"enabled": True})
 SHM_OFF = ShmSettings.model_validate({"enabled": False})
 PATH_SHM: dict[str, ShmSettings | None] = {"zenoh": None, "zenoh+codec": None, "zenoh+codec+handoff": None,
                                            "zenoh tcp": SHM_OFF, "sonoflow copy": SHM_OFF}
@@ -704,7 +704,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shm-pool-mib", type=int, help="pool size of the sonoflow shm path (default: the flow's)")
     args = parser.parse_args(argv)
     if args.shm_pool_mib:
-        PATH_SHM["sonoflow shm"] = ShmSettings.model_validate({"pool_bytes": args.shm_pool_mib << 20})
+        PATH_SHM["sonoflow shm"] = ShmSettings.model_validate({"enabled": True, "pool_bytes": args.shm_pool_mib << 20})
     if args.role == "router":
         return role_router(args.endpoint, settings_from_arg(args.shm))
     if args.role == "echo":

@@ -1081,6 +1081,7 @@ def _assemble(d: _Draft, record: RecordSpec | None, *, path: Path | None, text: 
             late_ticks=model.late_ticks,
         )
     device = any(spec.reads_device for spec in operators.values())
+    clock = clock or d.top.clock or ("wall" if device else "sim")
     return Flow(
         name=d.top.flow,
         seed=d.seed,
@@ -1090,9 +1091,9 @@ def _assemble(d: _Draft, record: RecordSpec | None, *, path: Path | None, text: 
         record=record,
         path=path,
         text=text,
-        clock=clock or d.top.clock or ("wall" if device else "sim"),
+        clock=clock,
         overrides=tuple(overrides),
-        shm=d.top.shm,
+        shm=d.top.shm.for_clock(clock),
     )
 
 

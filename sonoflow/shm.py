@@ -52,7 +52,13 @@ class ShmSettings(BaseModel):
     """The flow's ``shm:`` block: whether large payloads travel as shared memory, and how."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    enabled: StrictBool = True
+    enabled: StrictBool | None = None
+    """None (the default): on in wall time, off in sim time (``for_clock``). Zenoh 1.10's shared
+    memory can drop a message without a word when its receiver is descheduled for about 100 ms
+    before it maps the buffer (eclipse-zenoh/zenoh#2628): a loaded ``--rate 1`` sim sweep lost one
+    frame's image and bone mask, its two shared messages, while the frame's small ones arrived
+    and no link closed. Wall time counts such a loss like any other; a sim flow must lose nothing,
+    so it copies unless its flow says ``enabled: true``."""
     threshold_bytes: StrictInt = Field(DEFAULT_THRESHOLD_BYTES, ge=1)
     """Payloads of at least this many bytes go through the pool; smaller ones are copied."""
     pool_bytes: StrictInt = Field(DEFAULT_POOL_BYTES, ge=64 * 1024)
@@ -69,6 +75,10 @@ class ShmSettings(BaseModel):
             raise ValueError(f"threshold_bytes ({self.threshold_bytes}) is larger than pool_bytes "
                              f"({self.pool_bytes}): no payload could ever use the pool")
         return self
+
+    def for_clock(self, clock: str) -> ShmSettings:
+        """These settings with ``enabled`` decided for a flow on ``clock`` (see ``enabled``)."""
+        return self if self.enabled is not None else self.model_copy(update={"enabled": clock == "wall"})
 
 
 def default_shm_settings() -> ShmSettings:
@@ -134,7 +144,7 @@ class ShmPool:
         self._policy = alloc_policy(settings.policy)
 
     def wants(self, size: int) -> bool:
-        return self.settings.enabled and size >= self.settings.threshold_bytes
+        return bool(self.settings.enabled) and size >= self.settings.threshold_bytes
 
     def _open(self) -> Any:
         import zenoh

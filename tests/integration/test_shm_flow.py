@@ -1,5 +1,6 @@
-"""The demo flow (800x600 frames) with shared memory on, off, and with a pool too small for one
-frame: the same bytes on every key, and what the pool did in the recording's metadata."""
+"""The demo flow (800x600 frames) with shared memory on, off, by default (off: it is a sim flow) and
+with a pool too small for one frame: the same bytes on every key, and what the pool did in the
+recording's metadata."""
 
 from __future__ import annotations
 
@@ -30,9 +31,10 @@ def logged_runs(demo_recording: tuple[Path, str],
                 tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, str]]:
     tmp = tmp_path_factory.mktemp("shm")
     return {
-        "shm": demo_recording,  # tests/conftest.py: flows/demo.yaml as it is, shared with test_demo_flow.py
+        "default": demo_recording,  # tests/conftest.py: flows/demo.yaml as it is, shared with test_demo_flow.py
+        "shm": run_demo(tmp, "shm", "shm: {enabled: true}"),
         "copy": run_demo(tmp, "copy", "shm: {enabled: false}"),
-        "tiny": run_demo(tmp, "tiny", "shm: {pool_bytes: 131072}"),  # smaller than one frame
+        "tiny": run_demo(tmp, "tiny", "shm: {enabled: true, pool_bytes: 131072}"),  # smaller than one frame
     }
 
 
@@ -49,7 +51,7 @@ def source_counts(path: Path) -> dict[str, int]:
 def test_shared_memory_changes_no_byte_on_any_key(runs: dict[str, Path]) -> None:
     shm = payloads_by_key(runs["shm"])
     assert len(shm["demo/source/image"]) == 46
-    for other in ("copy", "tiny"):
+    for other in ("default", "copy", "tiny"):
         assert payloads_by_key(runs[other]) == shm, other
 
 
@@ -62,6 +64,12 @@ def test_the_recording_says_the_frames_went_through_the_pool(runs: dict[str, Pat
 
 def test_a_flow_with_shm_off_sends_nothing_through_a_pool(runs: dict[str, Path]) -> None:
     assert source_counts(runs["copy"])["shared"] == 0
+
+
+def test_a_sim_flow_copies_by_default(runs: dict[str, Path]) -> None:
+    assert source_counts(runs["default"])["shared"] == 0
+    settings = json.loads(read_recording(runs["default"]).metadata[SHM_METADATA]["settings"])
+    assert settings["enabled"] is False and settings["threshold_bytes"] == 65536
 
 
 def test_a_pool_too_small_for_a_frame_is_reported_exhausted_and_the_flow_still_completes(

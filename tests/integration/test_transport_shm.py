@@ -28,7 +28,7 @@ pytestmark = pytest.mark.slow  # real sessions, ~2 s a test
 
 KEY = "shmtest/cam/image"
 IMAGE = "sensor_msgs/msg/Image"
-ON = ShmSettings.model_validate({})
+ON = ShmSettings.model_validate({"enabled": True})
 OFF = ShmSettings.model_validate({"enabled": False})
 
 

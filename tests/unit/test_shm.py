@@ -18,13 +18,17 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def settings(**kw: object) -> ShmSettings:
-    return ShmSettings.model_validate(kw)
+    """Settings on unless ``enabled`` is given (a flow's default depends on its clock)."""
+    return ShmSettings.model_validate({"enabled": True, **kw})
 
 
-def test_defaults_are_on_with_a_64_kib_threshold_and_a_pool_that_holds_dozens_of_images() -> None:
+def test_defaults_are_on_in_wall_time_with_a_64_kib_threshold_and_a_pool_that_holds_dozens_of_images() -> None:
     s = default_shm_settings()
-    assert s.enabled and s.threshold_bytes == 64 * KIB and s.policy == "garbage-collect" and s.wait_ms == 0
+    assert s.enabled is None and s.threshold_bytes == 64 * KIB and s.policy == "garbage-collect" and s.wait_ms == 0
     assert s.pool_bytes // 480_052 >= 32
+    assert s.for_clock("wall").enabled is True and s.for_clock("sim").enabled is False
+    assert s.for_clock("sim").pool_bytes == s.pool_bytes
+    assert settings().for_clock("sim").enabled is True  # said in the flow: as said
 
 
 def test_session_config_bounds_zenohs_own_optimisation_by_the_threshold_or_turns_shm_off() -> None:
@@ -118,11 +122,15 @@ operators:
 """
 
 
-def test_the_flow_takes_an_shm_block_and_defaults_without_one() -> None:
-    assert parse_flow(FLOW).shm == default_shm_settings()
-    flow = parse_flow(FLOW + "shm: {threshold_bytes: 200000, pool_bytes: 8388608, policy: defragment, wait_ms: 2}\n")
-    assert flow.shm == settings(threshold_bytes=200_000, pool_bytes=8 << 20, policy="defragment", wait_ms=2)
-    assert parse_flow(FLOW + "shm: {enabled: false}\n").shm.enabled is False
+def test_the_flow_takes_an_shm_block_and_defaults_without_one_to_copies_in_sim_time_only() -> None:
+    assert parse_flow(FLOW).shm == settings(enabled=False)  # sim time: nothing may be lost
+    assert parse_flow(FLOW, clock="wall").shm == settings(enabled=True)
+    flow = parse_flow(FLOW + "shm: {threshold_bytes: 200000, pool_bytes: 8388608, policy: defragment, wait_ms: 2}\n",
+                      clock="wall")
+    assert flow.shm == settings(enabled=True, threshold_bytes=200_000, pool_bytes=8 << 20, policy="defragment",
+                                wait_ms=2)
+    assert parse_flow(FLOW + "shm: {enabled: false}\n", clock="wall").shm.enabled is False
+    assert parse_flow(FLOW + "shm: {enabled: true}\n").shm.enabled is True
 
 
 @pytest.mark.parametrize(("block", "message"), [
