@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -35,6 +36,18 @@ def payloads_by_key(path: Path) -> dict[str, list[bytes]]:
     for m in read_recording(path).messages():
         out[m.key].append(m.payload)
     return dict(out)
+
+
+@pytest.fixture
+def torch_one_thread() -> Iterator[None]:
+    """One torch thread for the test, as a test on a shared 2-core machine should use; the
+    count is put back afterwards. Modules opt in with ``pytest.mark.usefixtures("torch_one_thread")``."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture

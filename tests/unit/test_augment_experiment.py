@@ -18,10 +18,7 @@ import torch
 from operators.augment import datasets as D
 from operators.augment import experiment as E
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 # --------------------------------------------------------------------------- metrics

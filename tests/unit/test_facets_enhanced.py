@@ -24,11 +24,7 @@ from operators.facets.heatmap import FrameGeometry, pixel_to_probe_m, probe_to_p
 FAN = Fan.from_half_angle(0.038, 20.0, 0.07, 256)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 # -- geometry ---------------------------------------------------------------------------------------

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,20 +22,10 @@ from operators.facets.heatmap import (
     probe_to_pixel,
 )
 
-pytestmark = pytest.mark.slow  # builds torch networks
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("torch_one_thread")]  # builds torch networks
 
 TRAPEZOID = FrameGeometry(aperture_m=0.038, apex_distance_m=0.019 / math.tan(math.radians(20)), depth_m=0.070,
                           n_samples=128, size=64)
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.mark.parametrize("g", [TRAPEZOID, FrameGeometry(0.038, math.inf, 0.070, 256, 64)])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,17 +18,7 @@ from operators.facets.train import (
 )
 from operators.levels.classifier import predict, save_weights
 
-pytestmark = pytest.mark.slow  # builds torch networks
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("torch_one_thread")]  # builds torch networks
 
 
 @pytest.mark.parametrize("arch", ["small", "resnet18"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -13,17 +12,8 @@ import pytest
 
 from sonoflow.cli import main as sonoflow_main
 
-pytestmark = pytest.mark.slow  # renders ~1,700 frames and trains a CNN for about a minute
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# renders ~1,700 frames and trains a CNN for about a minute
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("torch_one_thread")]
 
 
 @pytest.fixture(scope="module")
