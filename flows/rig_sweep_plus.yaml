@@ -13,6 +13,7 @@ operators:
       tick: timer/hz/100
   - id: robot
     use: simrig.ops.robot_rig:RobotRig
+    config: {start_xy_mm: subject}   # the planner's start; with planner.length_mm set (S1): start_xy_mm=null
     inputs:
       command: planner/command
       tick: timer/hz/100

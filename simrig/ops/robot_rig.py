@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from simrig.ops.common import PROBE_FRAME, SubjectConfig, ground_truth_msg, pose_from_msg, pose_msg
 from simrig.safety import ProbeCommand as Command
 from simrig.safety import SafetyConfig
+from simrig.sweep import planned_span_m
 from simrig.tissue_contact import GriddedTissue
 from sonoflow.messages import (
     Clock,
@@ -53,6 +54,18 @@ def contact_grid(patient: Any) -> GriddedTissue:
 JOINT_NAMES = [f"iiwa_joint_{i + 1}" for i in range(7)]
 
 
+def start_xy_m(start_xy_mm: tuple[float, float] | Literal["subject"] | None, patient: Any) -> tuple[float, float]:
+    """The probe's start (patient x, y in m) from ``RobotRig.Config.start_xy_mm``: started on S1 while the
+    planner starts elsewhere, the robot moves there during the force ramp and the recorded sweep begins
+    on S1 whatever the planned start (docs/levels.md)."""
+    if start_xy_mm is None:
+        return 0.0, 0.0
+    if start_xy_mm == "subject":
+        return 0.0, planned_span_m(patient, None, None)[0]
+    x_mm, y_mm = start_xy_mm
+    return x_mm / 1000, y_mm / 1000
+
+
 class RobotRig(Operator):
     """KUKA LBR iiwa under hybrid force/impedance control on a simulated lumbar patient."""
 
@@ -75,6 +88,11 @@ class RobotRig(Operator):
         breathing: bool = Field(False, description="respiratory motion of the back (the seed scans in breath-hold)")
         breathing_hz: float = Field(0.25, gt=0, le=1)
         breathing_amplitude_mm: float = Field(1.5, ge=0, le=10)
+        start_xy_mm: tuple[float, float] | Literal["subject"] | None = Field(
+            None, description="where the probe is placed before the first command (patient x, y mm, y from the "
+                              "S1 tubercle), as a hand places it at the sweep's start; subject: the subject's drawn "
+                              "sweep start (0, offset), where SweepPlanner starts a sweep that follows the subject "
+                              "(no length, no offset); None: on S1, the rig's rest")
 
     inputs = {"command": ProbeCommand, "tick": Tick}
     outputs = {
@@ -109,7 +127,8 @@ class RobotRig(Operator):
         # One draw from the operator's generator seeds the sensor noise and the tissue fields.
         noise_seed = int(ctx.rng.integers(0, 2**63))
         rig = RigConfig(physics_hz=cfg.physics_hz, safety=safety, force_sensor=ForceSensorSpec.named(cfg.force_sensor),
-                        tissue=tissue, noise_seed=noise_seed)
+                        tissue=tissue, noise_seed=noise_seed,
+                        start_patient_xy_m=start_xy_m(cfg.start_xy_mm, self.patient))
         self.sim = RobotSim(rig, contact_grid(self.patient))
         self._published_truth = False
         self._mode = ""

@@ -6,6 +6,7 @@ import math
 from typing import Any
 
 import numpy as np
+import pytest
 
 from simrig.controller import Pose, quat_to_matrix
 from simrig.ops.common import SubjectConfig, pose_from_msg, pose_msg
@@ -54,6 +55,22 @@ def test_a_paramedian_sagittal_sweep_holds_its_force_off_the_midline() -> None:
     assert abs(last.position.x - 0.015) < 0.002 and abs(last.position.y - 0.020) < 0.002
     along_spine = quat_to_matrix([last.orientation.x, last.orientation.y, last.orientation.z, last.orientation.w])
     assert along_spine[1, 0] > 0.9  # the array (probe x) points cranially (measured 0.97: ~13 deg of tilt)
+
+
+def test_the_probe_is_placed_where_the_planner_starts_the_sweep() -> None:
+    """With ``start_xy_mm: subject`` the probe ramps its force at the subject's drawn start, where the
+    planner's first command is; on S1 (the default) it moves there during the ramp."""
+    from simrig.patient import Patient
+
+    start_y_m = Patient.from_seed(1).draw.sweep_start_offset_m
+    assert start_y_m < -0.008  # far enough from S1 to tell the two apart
+    commands = run_operator(SweepPlanner, config={"speed_mm_s": 20}, timers={"tick": TICK_NS}, seed=1)[:100]
+    assert commands[0][1].target.position.y == pytest.approx(start_y_m, abs=1e-6)
+    placed, rest = ([m.pose.position.y for port, m in run_operator(
+        RobotRig, [("command", c) for _, c in commands], timers={"tick": TICK_NS}, seed=1,
+        config={"start_xy_mm": start}) if port == "probe_pose"] for start in ("subject", None))
+    assert placed[0] == pytest.approx(start_y_m, abs=0.001) and np.ptp(placed) < 0.002
+    assert rest[0] == pytest.approx(0.0, abs=0.001) and rest[-1] == pytest.approx(start_y_m, abs=0.002)
 
 
 def _dark_line_fractions(follow_skin: bool) -> list[float]:
