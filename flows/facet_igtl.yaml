@@ -4,12 +4,12 @@
 # The emulator renders the trapezoidal (steered) view of Dataset III; the facet classifier rates each
 # frame; the enhancer localises the joint on facet frames (the heat-map U-Net), enhances the frame
 # (operators/facets/enhanced.py) and publishes it scan-converted with the pose it was taken at, and the
-# joint in the patient frame. Two OpenIGTLink servers (operators/bridges/igtl_out.py, unchanged):
-#   port 18944: IMAGE FacetImage placed in the patient frame (+ TRANSFORM ProbeToReference);
-#   port 18945: TRANSFORM FacetToReference, the joint's position (orientation: the probe's).
-# Slicer: two OpenIGTLinkIF connectors, type client, ports 18944 and 18945, started before this flow
-# (each server waits up to 60 s for its peer). The same three operators (facets is already there)
-# appended to flows/injection_guidance.yaml stream the guidance's sagittal sweeps.
+# joint in the patient frame. One OpenIGTLink server (operators/bridges/igtl_out.py), port 18944:
+#   IMAGE FacetImage placed in the patient frame (+ TRANSFORM ProbeToReference, the frame's pose);
+#   TRANSFORM FacetToReference, the joint's position (orientation: the probe's).
+# Slicer: one OpenIGTLinkIF connector, type client, port 18944, started before this flow (the server
+# waits up to 60 s for it). The same three operators (facets is already there) appended to
+# flows/injection_guidance.yaml stream the guidance's sagittal sweeps.
 flow: facet-igtl
 namespace: facet
 seed: 3
@@ -50,17 +50,13 @@ operators:
     start_timeout_s: 180
   - id: slicer
     use: operators.bridges.igtl_out:IgtlOut
-    config: {mode: server, port: 18944, image_device: FacetImage, wait_for_peer_s: 60, queue_size: 1024}
+    config: {mode: server, port: 18944, image_device: FacetImage, target_device: FacetToReference,
+             wait_for_peer_s: 60, queue_size: 1024}
     inputs:
       probe_pose: enhancer/frame_pose
       image_info: enhancer/image_info
       image: enhancer/image
-    start_timeout_s: 180
-  - id: slicer_target
-    use: operators.bridges.igtl_out:IgtlOut
-    config: {mode: server, port: 18945, pose_device: FacetToReference, wait_for_peer_s: 60, queue_size: 1024}
-    inputs:
-      probe_pose: enhancer/target
+      target: enhancer/target
     start_timeout_s: 180
 record:
   path: recordings/{flow}-{seed}.mcap

@@ -543,6 +543,8 @@ class IgtlOut(Operator):
         image_device: str = "Image_Reference"
         mask_device: str = "BoneMask_Reference"
         pose_device: str = "ProbeToReference"
+        target_device: str = Field("TargetToReference", description="TRANSFORM of the target input (a planned "
+                                   "point, e.g. a facet joint): sent beside the images, never placing them")
         label_device: str = "VertebraLevel"
         label_points_device: str | None = Field(
             None, description="POINT device with the probe position where each level came into view; None: off")
@@ -558,7 +560,8 @@ class IgtlOut(Operator):
         connect_timeout_s: float = Field(2.0, gt=0)
         reconnect_max_s: float = Field(2.0, gt=0, description="client: longest wait between connection attempts")
 
-        @field_validator("image_device", "mask_device", "pose_device", "label_device", "label_points_device")
+        @field_validator("image_device", "mask_device", "pose_device", "target_device", "label_device",
+                         "label_points_device")
         @classmethod
         def _device_name_fits(cls, name: str | None) -> str | None:
             if name is not None and not (0 < len(name.encode()) <= DEVICE_NAME_BYTES):
@@ -569,7 +572,7 @@ class IgtlOut(Operator):
     # Each image is placed with the newest pose and info at or before its stamp: at equal stamps
     # the runtime hands inputs over in this order, so the ones published beside it come first.
     inputs = {"probe_pose": PoseStamped, "image_info": UsImageInfo, "image": Image, "mask": Image,
-              "label": VertebraLabel}
+              "label": VertebraLabel, "target": PoseStamped}
     outputs = {}
 
     def setup(self, ctx: Context) -> None:
@@ -601,18 +604,20 @@ class IgtlOut(Operator):
         elif port == "image_info":
             spacing_mm(msg)  # a bad info fails here, naming its stamp
             self._info = msg
-        elif port == "probe_pose":
+        elif port in ("probe_pose", "target"):
             matrix = pose_matrix_mm(msg.pose)
             if matrix is None:
                 self._invalid_poses += 1
                 if self._invalid_poses == 1:
-                    ctx.log.warning("probe pose stamped %d ns is not valid (NaN or zero quaternion): not sent; "
-                                    "such poses are counted", stamp_ns_of(msg) or 0)
+                    ctx.log.warning("%s stamped %d ns is not valid (NaN or zero quaternion): not sent; such poses "
+                                    "are counted", port.replace("_", " "), stamp_ns_of(msg) or 0)
                 return None
-            self._reference_from_probe = matrix
-            self._probe_mm = matrix[:3, 3].copy()
+            if port == "probe_pose":
+                self._reference_from_probe = matrix
+                self._probe_mm = matrix[:3, 3].copy()
+            device = cfg.pose_device if port == "probe_pose" else cfg.target_device
             stamp_ns = stamp_ns_of(msg) or 0
-            self._offer(cfg.pose_device, transform_message(matrix, stamp_ns=stamp_ns, device=cfg.pose_device), stamp_ns)
+            self._offer(device, transform_message(matrix, stamp_ns=stamp_ns, device=device), stamp_ns)
         elif port == "label":
             self._on_label(msg, ctx)
         return None

@@ -44,24 +44,22 @@ class Reader(threading.Thread):
 
 
 @pytest.fixture(scope="module")
-def streamed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict[str, Any]], list[dict[str, Any]], str]:
+def streamed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict[str, Any]], str]:
+    """The flow's recording, what its one OpenIGTLink connection carried, and its output."""
     tmp = tmp_path_factory.mktemp("facet_igtl")
-    image_port, target_port = free_loopback_port(), free_loopback_port()
+    port = free_loopback_port()
     rec = tmp / "flow.mcap"
-    readers = [Reader(image_port), Reader(target_port)]
-    for reader in readers:
-        reader.start()
-    result = run_cli("run", FLOW, *SHORT, "--record", str(rec), "--set", f"slicer.port={image_port}",
-                     "--set", f"slicer_target.port={target_port}", timeout=900)
+    reader = Reader(port)
+    reader.start()
+    result = run_cli("run", FLOW, *SHORT, "--record", str(rec), "--set", f"slicer.port={port}", timeout=900)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    for reader in readers:
-        reader.join(60)
-        assert not reader.is_alive() and reader.error is None, reader.error
-    return rec, readers[0].messages, readers[1].messages, result.stdout + result.stderr
+    reader.join(60)
+    assert not reader.is_alive() and reader.error is None, reader.error
+    return rec, reader.messages, result.stdout + result.stderr
 
 
 def test_every_enhanced_image_arrives_placed_where_its_frame_was_taken(streamed: tuple) -> None:
-    rec, got, _, output = streamed
+    rec, got, output = streamed
     assert all(m["crc_ok"] for m in got)
     images = recorded(rec, "facet/enhancer/image")
     infos = {stamp_ns_of(i): i for i in recorded(rec, "facet/enhancer/image_info")}
@@ -87,21 +85,21 @@ def test_every_enhanced_image_arrives_placed_where_its_frame_was_taken(streamed:
         for i, j in [(0, 0), (cols - 1, rows - 1), (cols // 3, rows // 2)]:
             expected = world @ np.array([(i - (cols - 1) / 2) * spacing_mm, 0.0, (j + 0.5) * spacing_mm, 1.0])
             assert m["matrix"] @ np.array([i, j, 0, 1.0]) == pytest.approx(expected, abs=1e-2)
-    assert re.search(r"offered \d+ FacetImage, \d+ ProbeToReference; sent (\d+)", output)
+    assert re.search(r"offered \d+ FacetImage, \d+ FacetToReference, \d+ ProbeToReference; sent (\d+)", output)
 
 
 def test_the_facet_target_arrives_and_marks_the_joint_in_its_image(streamed: tuple) -> None:
     from operators.facets.dataset import joint_centres
     from simrig.patient import Patient
 
-    rec, got_images, got_targets, _ = streamed
+    rec, got, _ = streamed
     targets = recorded(rec, "facet/enhancer/target")
-    received = [m for m in got_targets if m["device"] == "FacetToReference"]
-    assert all(m["crc_ok"] for m in got_targets) and len(targets) >= 5
+    received = [m for m in got if m["device"] == "FacetToReference"]
+    assert all(m["crc_ok"] for m in got) and len(targets) >= 5
     assert [m["stamp_ns"] for m in received] == [stamp_ns_of(t) for t in targets]
     truth_mm = 1000 * next(j.position_m for j in joint_centres(Patient.from_seed(3))
                            if j.name == "L5-S1" and j.side == "right")
-    images = {m["stamp_ns"]: m for m in got_images if m["device"] == "FacetImage"}
+    images = {m["stamp_ns"]: m for m in got if m["device"] == "FacetImage"}
     errors = []
     for target, m in zip(targets, received, strict=True):
         position_mm = m["matrix"][:3, 3]

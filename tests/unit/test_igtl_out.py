@@ -283,6 +283,24 @@ def test_every_message_arrives_in_order_with_images_placed_by_pose_and_info(capl
     assert "dropped 0 with no peer, 0 from full queues, 0 unsent" in caplog.text
 
 
+def test_a_target_goes_out_as_its_own_transform_and_never_places_an_image(caplog: pytest.LogCaptureFixture) -> None:
+    port = free_loopback_port()
+    reader = Reader(port)
+    reader.start()
+    inputs = [("probe_pose", pose_stamped((0.0, 0.010, 0.0), (0, 0, 0, 1), 10_000_000)),
+              ("target", pose_stamped((0.0, 0.050, 0.020), (0, 0, 0, 1), 10_000_000)),
+              ("image", image_from_array(np.zeros((8, 4), np.uint8), stamp_ns=10_000_000)),
+              ("target", pose_stamped((float("nan"), 0.0, 0.0), (0, 0, 0, 1), 20_000_000))]
+    with caplog.at_level("INFO"):
+        run_operator(IgtlOut, inputs, config={"port": port, "wait_for_peer_s": 10, "target_device": "FacetToReference"})
+    reader.join(30)
+    by_device = {fields["device_name"]: msg for fields, msg, _ in reader.messages}
+    assert sorted(by_device) == ["FacetToReference", "Image_Reference", "ProbeToReference"]
+    assert [round(float(v), 3) for v in np.asarray(by_device["FacetToReference"].matrix)[:3, 3]] == [0, 50, 20]
+    assert float(by_device["Image_Reference"].ijk_to_world_matrix[1, 3]) == pytest.approx(10.0)  # the probe's
+    assert "target stamped 20000000 ns is not valid" in caplog.text and "1 invalid pose(s) skipped" in caplog.text
+
+
 def test_a_peer_that_does_not_read_costs_the_oldest_messages_not_memory(caplog: pytest.LogCaptureFixture) -> None:
     port = free_loopback_port()
     reader = Reader(port, read=False)
