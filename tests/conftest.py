@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import subprocess
 import sys
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import pytest
@@ -36,6 +38,36 @@ def payloads_by_key(path: Path) -> dict[str, list[bytes]]:
     for m in read_recording(path).messages():
         out[m.key].append(m.payload)
     return dict(out)
+
+
+def run_compose_services(compose_text: str, replace: dict[str, str], *, extra: Sequence[str] = (),
+                         timeout_s: float = 120.0) -> None:
+    """What the services of a compose file do, as plain processes: each ``python`` service's command
+    with ``replace`` applied to its arguments (the router's endpoint, the recording's path) and
+    ``extra`` appended; waits for the operators, then stops the recorder. The operators of a sim
+    flow exit only once the recorder has taken all they published, so the stop loses nothing."""
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        for line in compose_text.splitlines():
+            if not line.strip().startswith('command: ["python"'):
+                continue
+            argv = json.loads(line.split("command: ", 1)[1])
+            for old, new in replace.items():
+                argv = [a.replace(old, new) for a in argv]
+            procs.append(subprocess.Popen([sonoflow_cmd()[0], *argv[1:], *extra], cwd=REPO,
+                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+        recorder, *operators = procs  # compose lists the recorder first
+        for p in operators:
+            out, _ = p.communicate(timeout=timeout_s)
+            assert p.returncode == 0, out
+        recorder.send_signal(signal.SIGTERM)
+        out, _ = recorder.communicate(timeout=30)
+        assert recorder.returncode == 0, out
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
 
 
 @pytest.fixture

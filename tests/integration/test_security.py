@@ -39,7 +39,7 @@ from sonoflow.security import (
     open_lab,
 )
 from sonoflow.transport import SequencedPublisher, free_loopback_port, open_client, open_router
-from tests.conftest import REPO, payloads_by_key, run_cli, sonoflow_cmd
+from tests.conftest import REPO, payloads_by_key, run_cli, run_compose_services, sonoflow_cmd
 
 pytestmark = pytest.mark.slow
 
@@ -417,29 +417,9 @@ def test_secure_compose_services_run_a_flow_behind_the_barrier(lab: Path, tmp_pa
     rec = tmp_path / "compose.mcap"
     text = compose_yaml(flow, FLOW_FILE, secure="lab", mount=str(lab))
     assert "ca.key" not in text  # no container gets the CA's key
-    procs = []
     try:
-        for line in text.splitlines():
-            if not line.strip().startswith("command: [\"python\""):
-                continue
-            argv = json.loads(line.split("command: ", 1)[1])
-            argv = [a.replace("tls/zenoh:7447", endpoint).replace("recordings/secure-rig.mcap", str(rec))
-                    for a in argv]
-            procs.append(subprocess.Popen([sonoflow_cmd()[0], *argv[1:]], cwd=REPO,
-                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-        recorder, *operators = procs
-        for p in operators:
-            out, _ = p.communicate(timeout=120)
-            assert p.returncode == 0, out
-        time.sleep(0.5)
-        recorder.send_signal(signal.SIGTERM)
-        out, _ = recorder.communicate(timeout=30)
-        assert recorder.returncode == 0, out
+        run_compose_services(text, {"tls/zenoh:7447": endpoint, "recordings/secure-rig.mcap": str(rec)})
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
         router.close()
     counts = {k: len(v) for k, v in payloads_by_key(rec).items()}
     assert counts["secure/us/filtered"] == 50

@@ -17,7 +17,7 @@ from sonoflow.flow import load_flow
 from sonoflow.launcher import runtime_file
 from sonoflow.mcapio import read_recording
 from sonoflow.transport import free_loopback_endpoint, open_client, open_router
-from tests.conftest import REPO, payloads_by_key, run_cli, sonoflow_cmd
+from tests.conftest import REPO, payloads_by_key, run_cli, run_compose_services, sonoflow_cmd
 
 
 def start_long_demo(tmp_path: Path, *extra: str) -> subprocess.Popen[str]:
@@ -93,29 +93,11 @@ def test_compose_commands_run_a_flow_on_an_external_router(tmp_path: Path) -> No
     router = open_router(endpoint)
     flow = load_flow(REPO / "flows/demo.yaml", overrides=["source.duration_s=1"])
     rec = tmp_path / "compose.mcap"
-    procs = []
     try:
-        for line in compose_yaml(flow, "flows/demo.yaml").splitlines():
-            if not line.strip().startswith("command: [\"python\""):
-                continue
-            argv = json.loads(line.split("command: ", 1)[1])
-            argv = [a.replace("tcp/zenoh:7447", endpoint).replace("recordings/demo-7.mcap", str(rec)) for a in argv]
-            argv += ["--set", "source.duration_s=1"]
-            procs.append(subprocess.Popen([sonoflow_cmd()[0], *argv[1:]], cwd=REPO,
-                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-        recorder, *operators = procs
-        for p in operators:
-            out, _ = p.communicate(timeout=90)
-            assert p.returncode == 0, out
-        time.sleep(0.5)
-        recorder.send_signal(signal.SIGTERM)
-        out, _ = recorder.communicate(timeout=30)
-        assert recorder.returncode == 0, out
+        run_compose_services(compose_yaml(flow, "flows/demo.yaml"),
+                             {"tcp/zenoh:7447": endpoint, "recordings/demo-7.mcap": str(rec)},
+                             extra=["--set", "source.duration_s=1"], timeout_s=90)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
         router.close()
     counts = {k: len(v) for k, v in payloads_by_key(rec).items()}
     assert counts == {"demo/source/image": 31, "demo/source/signal": 250, "demo/filter/filtered": 250,
