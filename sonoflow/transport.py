@@ -49,15 +49,16 @@ def free_loopback_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_loopback_port()}"
 
 
-LOSSLESS_BLOCK_WAIT_US = 24 * 3600 * 10**6
+LOSSLESS_BLOCK_WAIT_US = 60 * 10**6
 """Sim time: how long a BLOCK put may wait for room in a link's queue before Zenoh closes the link.
 
-Zenoh's default (5 s) closes it, and drops what was queued on it, when a consumer is that far
-behind; the link then reconnects and nothing says what was lost but a sequence gap (a loaded
-``--rate 1`` sweep lost one bone-mask frame to its recorder that way). In sim time the credit
-protocol already paces every producer to its consumers, so a slow consumer must only slow the
-flow: a day stands for never. Wall time keeps the default: a frozen subscriber of BLOCK traffic
-(end markers, control) must not hold a session forever.
+Zenoh's default (5 s) closes it, and drops what was queued on it, when a consumer has not read for
+that long; the link then reconnects and nothing says what was lost but a sequence gap (a consumer
+stopped for 7 s lost 78 of 200 frames so: tests/integration/test_flow_control.py). In sim time the
+credit protocol already paces every producer to its consumers, and a consumer's receiving thread
+only queues, so a live process drains its link within moments even on a loaded machine: a
+minute is far past any such stall, yet bounds how long an outside subscriber frozen for good (a
+stopped ``sonoflow echo``) can hold a sim flow. Wall time keeps Zenoh's 5 s.
 """
 
 

@@ -106,7 +106,7 @@ def test_compose_commands_run_a_flow_on_an_external_router(tmp_path: Path) -> No
 
 def test_a_stalled_subscriber_does_not_stall_the_flow(tmp_path: Path) -> None:
     """In wall time (a live view): a viewer that stops reading costs the flow nothing. In sim time
-    the flow publishes with BLOCK, so such a viewer can hold it up to Zenoh's block timeout (README)."""
+    the flow publishes with BLOCK, so such a viewer can hold it up to a minute (README)."""
     rec = tmp_path / "stalled.mcap"
     proc = start_long_demo(tmp_path, "--record", str(rec), "--clock", "wall")
     frozen = None

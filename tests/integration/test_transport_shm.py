@@ -38,10 +38,14 @@ class Taker:
 
     got: dict[int, tuple[bytes, bool]] = field(default_factory=dict)
     cond: threading.Condition = field(default_factory=threading.Condition)
+    reached: threading.Event = field(default_factory=threading.Event)
+    """A probe (a payload without our attachment) arrived: the subscription is routed."""
 
     def __call__(self, sample: zenoh.Sample) -> None:
         att = unpack_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
-        assert att is not None
+        if att is None:
+            self.reached.set()
+            return
         with self.cond:
             self.got[att.sequence] = (sample.payload.to_bytes(), sample.payload.as_shm() is not None)
             self.cond.notify_all()
@@ -75,7 +79,11 @@ def frames() -> list[object]:
 
 def publish(session: zenoh.Session, pool: ShmPool | None, takers: list[Taker]) -> list[bytes]:
     pub = SequencedPublisher(session, KEY, IMAGE, pool=pool)
-    time.sleep(0.5)  # let the subscriptions reach the publisher's router
+    deadline = time.monotonic() + 30
+    while not all(t.reached.is_set() for t in takers):  # probes until every subscription is routed
+        assert time.monotonic() < deadline, "a subscription never reached the publisher"
+        session.put(KEY, b"probe")
+        time.sleep(0.02)
     sent = []
     for msg in frames():
         sent.append(bytes(encode(msg)))
