@@ -54,7 +54,7 @@ LOSSLESS_BLOCK_WAIT_US = 60 * 10**6
 
 Zenoh's default (5 s) closes it, and drops what was queued on it, when a consumer has not read for
 that long; the link then reconnects and nothing says what was lost but a sequence gap (a consumer
-stopped for 7 s lost 78 of 200 frames so: tests/integration/test_flow_control.py). In sim time the
+stopped for 7 s lost 78 of 200 480 KB frames so; tests/integration/test_flow_control.py). In sim time the
 credit protocol already paces every producer to its consumers, and a consumer's receiving thread
 only queues, so a live process drains its link within moments even on a loaded machine: a
 minute is far past any such stall, yet bounds how long an outside subscriber frozen for good (a
