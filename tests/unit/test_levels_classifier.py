@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -28,17 +27,8 @@ from operators.levels.classifier import (
 from sonoflow.harness import run_operator
 from sonoflow.messages import image_from_array
 
-pytestmark = pytest.mark.slow  # torch networks; the retraining runs the rig and trains for a minute
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Any:
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# torch networks; the retraining runs the rig and trains for a minute
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("torch_one_thread")]
 
 
 def tiny_weights(tmp_path: Path, arch: str = "resnet18", size: int = 32) -> Path:

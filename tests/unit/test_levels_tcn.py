@@ -26,12 +26,7 @@ from operators.levels.tcn import (
 )
 from operators.levels.tracker import ConstantVelocityTracker
 
-pytestmark = pytest.mark.slow  # trains a network for a few seconds
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    torch.set_num_threads(1)
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("torch_one_thread")]  # trains a network for a few seconds
 
 
 def test_architecture_is_the_seeds() -> None:
