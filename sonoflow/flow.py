@@ -170,6 +170,11 @@ class Flow:
     shm: ShmSettings = field(default_factory=default_shm_settings)
     """How large payloads travel between the flow's processes (``shm:`` block, sonoflow/shm.py)."""
 
+    def records(self, key: str) -> bool:
+        """Whether the flow's recorder, when it has one (a ``record`` section or ``--record``),
+        writes ``key``: every key unless the section lists some."""
+        return self.record is None or not self.record.keys or key in self.record.keys
+
     def consumers_of(self, key: str) -> dict[str, int]:
         """Operator id -> queue size of every input of the flow wired to ``key``."""
         return {op.id: i.queue_size for op in self.operators.values() for i in op.inputs.values() if i.key == key}

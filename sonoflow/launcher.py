@@ -27,7 +27,7 @@ import zenoh
 
 from sonoflow.flow import Flow, OperatorSpec
 from sonoflow.node import TRACEBACK_BEGIN, TRACEBACK_END
-from sonoflow.protocol import RECORDER_ID, Control, Status, alive_key, control_key, status_key
+from sonoflow.protocol import RECORDER_ID, Ack, Control, Status, ack_key, alive_key, control_key, status_key
 from sonoflow.security import LAUNCHER_ID, SecureLab
 from sonoflow.transport import free_loopback_endpoint, open_client, open_router
 from sonoflow.zygote import ForkedProcess, Zygote
@@ -311,7 +311,8 @@ class Launcher:
         t_start = time.monotonic()
         while True:
             now = time.monotonic()
-            self._reap(now)
+            for ended in self._reap(now):
+                self._release_inputs(ended, session)
             if not self.busy():
                 break
             wants_stop = (
@@ -412,7 +413,9 @@ class Launcher:
                 with self.board.lock:
                     self.board.seen_at.pop(c.id, None)  # one kill per silence
 
-    def _reap(self, now: float) -> None:
+    def _reap(self, now: float) -> list[Child]:
+        """Restart what its policy restarts; return the children that ended well for good."""
+        ended: list[Child] = []
         self._check_health(now)
         for c in self.children.values():
             if c.restart_at is not None and now >= c.restart_at:
@@ -433,6 +436,8 @@ class Launcher:
                 c.state = c.outcome = "done"
                 if policy and policy.policy == "always" and not stopping and c.restarts < policy.max_restarts:
                     c.restart_at = now + policy.delay_s(c.restarts)
+                else:
+                    ended.append(c)
                 continue
             c.state = "failed"
             c.outcome = f"failed (exit code {c.exit_code})"
@@ -448,6 +453,18 @@ class Launcher:
                 if not stopping:
                     self.console.line(f"[{c.id}] {c.outcome}; restart policy exhausted, stopping the flow")
                 self.failed = True
+        return ended
+
+    def _release_inputs(self, child: Child, session: zenoh.Session) -> None:
+        """Sim time: say for a consumer that ended cleanly that it takes nothing more. It said so
+        itself, but a process's last messages can die with it (Zenoh's close does not flush what
+        is queued; seen under load: a producer then waited for it forever)."""
+        if self.flow.clock != "sim" or child.spec is None:
+            return
+        gone = Ack.gone(child.instance).encode()
+        for inp in child.spec.inputs.values():
+            if inp.key:
+                session.put(ack_key(self.flow.namespace, child.id, inp.key), gone)
 
     def _join_reader(self, child: Child) -> None:
         if child.reader is not None:

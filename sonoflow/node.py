@@ -220,8 +220,7 @@ class Node:
 
     def _flow_control(self, key: str, recorder: bool) -> FlowControl:
         windows = self.flow.consumers_of(key)
-        record = self.flow.record
-        if recorder and record is not None and (record.keys is None or key in record.keys):
+        if recorder and self.flow.records(key):  # ``--record`` without a record section too
             windows[RECORDER_ID] = RECORDER_WINDOW
         restartable = any(self.flow.operators[c].restart.policy != "never" for c in windows if c != RECORDER_ID)
         return FlowControl(self.flow.namespace, windows, retain=restartable,

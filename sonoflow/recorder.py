@@ -102,8 +102,6 @@ class Recorder:
             for inp in spec.inputs.values():
                 if inp.kind == "key" and inp.key:
                     self.key_types.setdefault(inp.key, inp.msgtype)
-        wanted = flow.record.keys if flow.record else None
-        self.wanted = set(wanted) if wanted else None
         kwargs: dict[str, Any] = {"chunk_size": chunk_size} if chunk_size else {}
         out_path.parent.mkdir(parents=True, exist_ok=True)
         self.writer = RecordingWriter(out_path, **kwargs)
@@ -161,7 +159,7 @@ class Recorder:
         assert self.journal is not None
         att = unpack_attachment(raw_att)
         msgtype = msgtype_from_encoding(encoding) or self.key_types.get(key)
-        if ((att is not None and att.end_of_stream) or (self.wanted is not None and key not in self.wanted)
+        if ((att is not None and att.end_of_stream) or not self.flow.records(key)
                 or msgtype is None or not self._type_ok(msgtype)):
             self.journal.skip()
             return
@@ -248,7 +246,7 @@ class Recorder:
                 self.ended.add(key)
                 return
             self._note_written(key, att.instance, att.sequence)  # even when not kept: nothing to wait for
-        if self.wanted is not None and key not in self.wanted:
+        if not self.flow.records(key):
             return
         msgtype = msgtype_from_encoding(encoding) or self.key_types.get(key)
         if msgtype is None:

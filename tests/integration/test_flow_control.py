@@ -242,3 +242,26 @@ def test_in_sim_time_a_consumer_stalled_past_zenohs_block_timeout_loses_nothing(
     assert _stalled_consumer_receives(lossless=True) == list(range(1, 61))
     default = _stalled_consumer_receives(lossless=False)
     assert len(default) < 60, "Zenoh kept a link stalled past its 5 s BLOCK timeout"
+
+
+def test_a_flow_recorded_with_the_record_flag_alone_paces_every_output_by_the_recorder(sessions: Sessions) -> None:
+    """``sonoflow run FLOW --record PATH`` on a flow with no ``record`` section: the recorder takes
+    every key, so every output must wait for it. Before, none did: an operator whose outputs only
+    the recorder took ended and closed at once, and what Zenoh still queued died with the process
+    (a loaded test: 7 of 21 augmented frames recorded, then a hang)."""
+    from sonoflow.flow import parse_flow
+    from sonoflow.node import RECORDER_WINDOW, Node
+    from sonoflow.protocol import RECORDER_ID
+    from tests.conftest import REPO
+
+    text = (REPO / "flows/demo.yaml").read_text().split("\nrecord:")[0]
+    flow = parse_flow(text, clock="sim")
+    assert flow.record is None
+    producer, _ = sessions
+    node = Node(flow, flow.operators["source"], producer, instance=0, recorder=True)
+    try:
+        windows = {pub.key: pub._credit.control.windows for pub in node.publishers.values() if pub._credit}
+    finally:
+        node.close()
+    assert set(windows) == {out.key for out in flow.operators["source"].outputs.values()}
+    assert all(w.get(RECORDER_ID) == RECORDER_WINDOW for w in windows.values()), windows

@@ -148,3 +148,31 @@ def test_policy_always_restarts_an_operator_that_ended_well(tmp_path: Path) -> N
     images = list(read_recording(rec).messages(keys=["always/source/image"]))
     assert [m.sequence for m in images] == list(range(1, 17)) * 2  # two instances, each from sequence 1
     assert read_recording(rec).metadata["sonoflow.missed"]["always/source/image"] == "0"
+
+
+def test_in_sim_time_nobody_waits_for_a_consumer_that_ended_without_its_goodbye(tmp_path: Path) -> None:
+    """A consumer that exits cleanly mid-stream before its last acknowledgements and its "gone" go
+    out (what Zenoh's close can do under load) must not leave its producer waiting for it: the
+    launcher says it is gone (before, the source waited forever: seen in a loaded test)."""
+    flow = tmp_path / "vanish.yaml"
+    flow.write_text("""flow: vanish
+namespace: vanish
+seed: 1
+clock: sim
+operators:
+  - id: source
+    use: operators.demo:DemoSource
+    config: {duration_s: 3.0, width: 32, height: 24}
+    inputs: {frame_tick: timer/hz/30, sample_tick: timer/ms/10}
+  - id: faulty
+    use: tests.operators.faults:FaultyPassThrough
+    config: {fail_in: vanish, after_messages: 5}
+    inputs: {signal: {source: source/signal, queue_size: 8}}
+""")
+    rec = tmp_path / "vanish.mcap"
+    result = run_cli("run", str(flow), "--rate", "max", "--record", str(rec), timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    recording = read_recording(rec)
+    samples = list(recording.messages(keys=["vanish/source/signal"]))
+    assert [m.sequence for m in samples] == list(range(1, 301))  # the source ran to its end
+    assert recording.metadata["sonoflow.missed"]["vanish/source/signal"] == "0"

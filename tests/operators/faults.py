@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any, Literal
 
@@ -16,11 +17,13 @@ class InjectedFault(RuntimeError):
 
 
 class FaultyPassThrough(Operator):
-    """Passes samples through; can hang or raise in setup, or raise on the n-th message of an instance."""
+    """Passes samples through; can hang or raise in setup, raise on the n-th message of an instance,
+    or vanish there: end the process with exit code 0 at once, as if its last messages (its
+    acknowledgements, its goodbye) had died with it."""
 
     class Config(BaseModel):
         model_config = ConfigDict(frozen=True, extra="forbid")
-        fail_in: Literal["never", "setup", "message"] = "message"
+        fail_in: Literal["never", "setup", "message", "vanish"] = "message"
         after_messages: int = Field(10, ge=0)
         setup_delay_s: float = Field(0.0, ge=0, description="hang in setup, to test start deadlines")
 
@@ -37,6 +40,8 @@ class FaultyPassThrough(Operator):
         self._seen += 1
         if ctx.config.fail_in == "message" and self._seen > ctx.config.after_messages:
             raise InjectedFault(f"message {self._seen} makes {ctx.operator_id!r} fail as configured")
+        if ctx.config.fail_in == "vanish" and self._seen > ctx.config.after_messages:
+            os._exit(0)
         yield "signal", msg
 
 

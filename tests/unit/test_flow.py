@@ -168,6 +168,15 @@ def test_long_form_inputs() -> None:
     assert flow.operators["sink"].inputs["image"].queue_size == 2
 
 
+def test_a_recorder_takes_every_key_unless_the_record_section_lists_some() -> None:
+    listed = golden("valid-record.yaml")
+    assert listed.records("ext/filtered") and not listed.records("recorded/filter/filtered")
+    text = (REPO / "flows/demo.yaml").read_text().split("\nrecord:")[0]  # ``--record`` only
+    unlisted = parse_flow(text)
+    assert unlisted.record is None
+    assert all(unlisted.records(key) for key in unlisted.output_types())
+
+
 def test_record_section_substitutes_and_resolves() -> None:
     flow = golden("valid-record.yaml")
     assert flow.record is not None
