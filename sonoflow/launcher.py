@@ -29,7 +29,7 @@ from sonoflow.flow import Flow, OperatorSpec
 from sonoflow.node import TRACEBACK_BEGIN, TRACEBACK_END
 from sonoflow.protocol import RECORDER_ID, Ack, Control, Status, ack_key, alive_key, control_key, status_key
 from sonoflow.security import LAUNCHER_ID, SecureLab
-from sonoflow.transport import free_loopback_endpoint, open_client, open_router
+from sonoflow.transport import free_loopback_endpoint, open_client, open_router, put_end
 from sonoflow.zygote import ForkedProcess, Zygote
 
 BEHIND_WARN_MS = 1000.0
@@ -312,7 +312,7 @@ class Launcher:
         while True:
             now = time.monotonic()
             for ended in self._reap(now):
-                self._release_inputs(ended, session)
+                self._settle(ended, session)
             if not self.busy():
                 break
             wants_stop = (
@@ -455,16 +455,21 @@ class Launcher:
                 self.failed = True
         return ended
 
-    def _release_inputs(self, child: Child, session: zenoh.Session) -> None:
-        """Sim time: say for a consumer that ended cleanly that it takes nothing more. It said so
-        itself, but a process's last messages can die with it (Zenoh's close does not flush what
-        is queued; seen under load: a producer then waited for it forever)."""
+    def _settle(self, child: Child, session: zenoh.Session) -> None:
+        """Sim time: say again what the last messages of a consumer that ended cleanly said (its
+        inputs take nothing more, its outputs have ended), since they can die with its process:
+        Zenoh's close does not flush what is still queued. Seen under load: a producer waited for
+        the acknowledgements, and a consumer for the end, of a process that was gone. Every data
+        message was taken before the process could end (it waits for that), so nothing but
+        these markers can still be on the way."""
         if self.flow.clock != "sim" or child.spec is None:
             return
         gone = Ack.gone(child.instance).encode()
         for inp in child.spec.inputs.values():
             if inp.key:
                 session.put(ack_key(self.flow.namespace, child.id, inp.key), gone)
+        for out in child.spec.outputs.values():  # sequence 0: no gap is counted, whatever the last was
+            put_end(session, out.key, out.msgtype, sequence=0, instance=child.instance)
 
     def _join_reader(self, child: Child) -> None:
         if child.reader is not None:

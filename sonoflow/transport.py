@@ -177,6 +177,13 @@ def unpack_attachment(raw: bytes | None) -> Attachment | None:
     return Attachment(flags=flags, instance=instance, sequence=sequence)
 
 
+def put_end(session: zenoh.Session, key: str, msgtype: str, *, sequence: int, instance: int) -> None:
+    """The end marker of a stream (``sequence``: its last message). BLOCK so it is never dropped."""
+    session.put(key, b"", encoding=encoding_for(msgtype),
+                attachment=pack_attachment(sequence, instance=instance, flags=FLAG_END_OF_STREAM),
+                congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 @dataclass
 class FlowControl:
     """Sim time: how one output key is paced by the consumers the flow wires to it.
@@ -308,15 +315,9 @@ class SequencedPublisher:
         self.put(encode(msg))
 
     def end(self) -> None:
-        """Tell subscribers this stream is complete. BLOCK so the marker itself is never dropped."""
+        """Tell subscribers this stream is complete."""
         self.ended = True
-        self._session.put(
-            self.key,
-            b"",
-            encoding=self._encoding,
-            attachment=pack_attachment(self.sequence, instance=self._instance, flags=FLAG_END_OF_STREAM),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
+        put_end(self._session, self.key, self.msgtype, sequence=self.sequence, instance=self._instance)
 
     def wait_taken(self) -> None:
         """Sim time, after ``end``: wait until every consumer has taken the whole stream, so one

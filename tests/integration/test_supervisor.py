@@ -150,10 +150,11 @@ def test_policy_always_restarts_an_operator_that_ended_well(tmp_path: Path) -> N
     assert read_recording(rec).metadata["sonoflow.missed"]["always/source/image"] == "0"
 
 
-def test_in_sim_time_nobody_waits_for_a_consumer_that_ended_without_its_goodbye(tmp_path: Path) -> None:
-    """A consumer that exits cleanly mid-stream before its last acknowledgements and its "gone" go
-    out (what Zenoh's close can do under load) must not leave its producer waiting for it: the
-    launcher says it is gone (before, the source waited forever: seen in a loaded test)."""
+def test_in_sim_time_nobody_waits_for_an_operator_that_ended_without_its_goodbye(tmp_path: Path) -> None:
+    """An operator that exits cleanly mid-stream before its last acknowledgements, its "gone" and
+    its end markers go out (what Zenoh's close can do under load) must leave neither its producer
+    nor its consumer waiting for it: the launcher says them again (before, both waited forever; a
+    loaded test hung that way)."""
     flow = tmp_path / "vanish.yaml"
     flow.write_text("""flow: vanish
 namespace: vanish
@@ -168,6 +169,10 @@ operators:
     use: tests.operators.faults:FaultyPassThrough
     config: {fail_in: vanish, after_messages: 5}
     inputs: {signal: {source: source/signal, queue_size: 8}}
+  - id: filter
+    use: operators.butterworth:ButterworthFilter
+    config: {cutoff_hz: 5.0, sample_rate_hz: 100}
+    inputs: {signal: faulty/signal}
 """)
     rec = tmp_path / "vanish.mcap"
     result = run_cli("run", str(flow), "--rate", "max", "--record", str(rec), timeout=120)
@@ -176,3 +181,8 @@ operators:
     samples = list(recording.messages(keys=["vanish/source/signal"]))
     assert [m.sequence for m in samples] == list(range(1, 301))  # the source ran to its end
     assert recording.metadata["sonoflow.missed"]["vanish/source/signal"] == "0"
+    # What it passed on before it vanished (its last outputs may have died with it), and the filter
+    # ended (the run did) on what reached it.
+    passed = [m.payload for m in recording.messages(keys=["vanish/faulty/signal"])]
+    assert passed == [m.payload for m in samples[:len(passed)]] and len(passed) <= 5
+    assert len(list(recording.messages(keys=["vanish/filter/filtered"]))) <= len(passed)
