@@ -70,7 +70,8 @@ class SweepConfig:
         (:func:`subject_sweep_span_m`), force from BMI."""
         offset = patient.draw.sweep_start_offset_m if start_offset_m is None else start_offset_m
         tips = tuple(v.spinous_y_m for v in patient.vertebrae)
-        start, length = subject_sweep_span_m(offset, tips, patient.spacings_m)
+        start, length = subject_sweep_span_m(offset, tips, patient.spacings_m,
+                                             end_past_gap=patient.draw.sweep_end_past_gap)
         return SweepConfig(speed_mps=speed_mps, length_m=length, force_n=default_force_n(patient.params.bmi),
                            start_patient_xy_m=(lateral_offset_m, start), **kwargs)  # type: ignore[arg-type]
 
@@ -91,21 +92,17 @@ class SubjectSpine(Protocol):
     def params(self) -> Any: ...
 
 
-#: The sweep ends this far above the middle of the T12-L1 gap: L1 and the gap above it are seen
-#: whole even by a transverse probe whose elevation slice is a few mm thick.
-SWEEP_END_MARGIN_M = 0.010
-
-
 def subject_sweep_span_m(start_offset_m: float, tip_y_m: tuple[float, ...] | list[float],
-                         spacings_m: tuple[float, ...] | list[float]) -> tuple[float, float]:
+                         spacings_m: tuple[float, ...] | list[float], *, end_past_gap: float) -> tuple[float, float]:
     """Start (y along the spine, m) and length of a sweep from S1 (+ offset) past L1.
 
     ``tip_y_m``: spinous tips S1, L5, ..., L1, T12; ``spacings_m``: tip to tip, S1-L5 ... L1-T12.
-    The end is the middle of the T12-L1 gap plus :data:`SWEEP_END_MARGIN_M`, so the length
-    follows the subject's spine and L1 is always inside.
+    The end is the middle of the T12-L1 gap plus ``end_past_gap`` L1-T12 spacings (the subject's
+    draw, ``population.SWEEP_END_PAST_GAP_RANGE``), so the length follows the subject's spine, L1
+    is always inside, and where the sweep ends does not say where L1 is.
     """
     start = float(start_offset_m)
-    end = float(tip_y_m[5]) + 0.5 * float(spacings_m[5]) + SWEEP_END_MARGIN_M
+    end = float(tip_y_m[5]) + (0.5 + float(end_past_gap)) * float(spacings_m[5])
     return start, end - start
 
 
@@ -120,7 +117,8 @@ def planned_span_m(patient: SubjectSpine, start_offset_mm: float | None,
         start_m = patient.draw.sweep_start_offset_m if length_mm is None else 0.0
     if length_mm is None:
         tips = tuple(v.spinous_y_m for v in patient.vertebrae)
-        return start_m, subject_sweep_span_m(start_m, tips, patient.spacings_m)[1]
+        return start_m, subject_sweep_span_m(start_m, tips, patient.spacings_m,
+                                             end_past_gap=patient.draw.sweep_end_past_gap)[1]
     return start_m, length_mm / 1000
 
 

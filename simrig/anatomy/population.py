@@ -60,6 +60,12 @@ FAT_RESIDUAL_SIGMA = 0.25
 SIZE_RESIDUAL_SIGMA = 0.045
 REFERENCE_HEIGHT_M = 1.72
 SWEEP_START_SPREAD_M = 0.015
+SWEEP_END_PAST_GAP_RANGE = (0.3, 0.95)
+"""How far past the middle of the T12-L1 gap a subject's sweep ends, in L1-T12 spacings: at least
+0.3 (about 10 mm), so L1 and the gap above it are seen whole even through a few mm of elevation
+slice; at most 0.95, short of the middle of the T11-T12 gap, past which T11 (not modelled) would
+come into view. Drawn, not fixed: with a fixed margin the sweep's end gave L1's position away (a
+TCN on a zero input named every level, docs/levels.md)."""
 _FEMALE_FAT_FACTOR = 1.2
 
 
@@ -109,6 +115,7 @@ class SubjectDraw:
     speckle_seed: int
     geometry_seed: int
     sweep_start_offset_m: float
+    sweep_end_past_gap: float
 
     @property
     def fat_thickness_m(self) -> float:
@@ -166,6 +173,7 @@ def draw_subject(
         speckle_seed=speckle_seed,
         geometry_seed=int(geometry.integers(0, 2**62)),
         sweep_start_offset_m=float(scan.uniform(-SWEEP_START_SPREAD_M, SWEEP_START_SPREAD_M)),
+        sweep_end_past_gap=float(scan.uniform(*SWEEP_END_PAST_GAP_RANGE)),  # after the start: it keeps its draw
     )
 
 
@@ -180,13 +188,14 @@ def population_rows(n: int, first_seed: int = 0) -> dict[str, np.ndarray]:
 
     cols: dict[str, list[float]] = {k: [] for k in (
         "height_m", "bmi", "female", "lordosis_deg", "fat_mm", "skin_mm", "l3_tip_depth_mm",
-        "spacing_mm", "l1_y_mm", "sweep_start_mm", "sweep_length_mm", "l3_canal_width_mm",
+        "spacing_mm", "l1_y_mm", "sweep_start_mm", "sweep_length_mm", "sweep_end_past_l1_mm", "l3_canal_width_mm",
         "l3_spinous_length_mm", "l3_skin_to_canal_mm", "l4_l5_disc_mm", "l3_skin_bump_mm", "l5_skin_bump_mm",
         "l5_over_l3_bump", "l5_extra_cover_mm", "l5_minus_l3_tip_depth_mm", *ACOUSTIC_RANGES)}
     for seed in range(first_seed, first_seed + n):
         d = draw_subject(seed)
         spine = draw_spine(d)
-        start, length = subject_sweep_span_m(d.sweep_start_offset_m, spine.tip_y_m, spine.spacings_m)
+        start, length = subject_sweep_span_m(d.sweep_start_offset_m, spine.tip_y_m, spine.spacings_m,
+                                             end_past_gap=d.sweep_end_past_gap)
         l3 = spine.shapes[3]
         row = {
             "height_m": d.params.height_m, "bmi": d.params.bmi, "female": float(d.female),
@@ -195,6 +204,7 @@ def population_rows(n: int, first_seed: int = 0) -> dict[str, np.ndarray]:
             "l3_tip_depth_mm": 1e3 * (d.skin_thickness_m + d.fat_thickness_m + d.supraspinous_m),
             "spacing_mm": 1e3 * float(np.mean(spine.spacings_m[1:5])), "l1_y_mm": 1e3 * spine.tip_y_m[5],
             "sweep_start_mm": 1e3 * start, "sweep_length_mm": 1e3 * length,
+            "sweep_end_past_l1_mm": 1e3 * (start + length - spine.tip_y_m[5]),
             "l3_canal_width_mm": l3.canal_width_mm * spine.scales[3],
             "l3_spinous_length_mm": l3.spinous_length_mm * spine.scales[3],
             "l3_skin_to_canal_mm": 1e3 * (d.skin_thickness_m + d.fat_thickness_m + d.supraspinous_m)

@@ -73,17 +73,21 @@ def test_spacing_follows_height_with_scatter() -> None:
     assert spacing.min() > 0.030 and spacing.max() < 0.050
 
 
-def test_l1_is_inside_every_sweep_and_the_start_varies_around_s1() -> None:
-    starts = []
+def test_l1_is_inside_every_sweep_and_the_start_and_the_end_vary() -> None:
+    starts, end_past_l1 = [], []
     for seed in range(200):
         d = draw_subject(seed)
         spine = draw_spine(d)
-        start, length = subject_sweep_span_m(d.sweep_start_offset_m, spine.tip_y_m, spine.spacings_m)
+        start, length = subject_sweep_span_m(d.sweep_start_offset_m, spine.tip_y_m, spine.spacings_m,
+                                             end_past_gap=d.sweep_end_past_gap)
         l1, half_gap = spine.tip_y_m[5], 0.5 * spine.spacings_m[5]
         assert start <= spine.tip_y_m[0] + SWEEP_START_SPREAD_M and start >= -SWEEP_START_SPREAD_M
         assert start + length >= l1 + half_gap, seed  # L1 and the gap above it are swept
+        assert start + length < spine.tip_y_m[6] + half_gap, seed  # short of T11, which is not modelled
         starts.append(start)
+        end_past_l1.append(start + length - l1)
     assert np.ptp(starts) > 0.02  # spread over most of the +-15 mm
+    assert np.ptp(end_past_l1) > 0.02  # the end does not say where L1 is
     # The planner's sweep for a built subject agrees with the light-weight draw.
     p = Patient.from_seed(3)
     cfg = SweepConfig.for_patient(p)
