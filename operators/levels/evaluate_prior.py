@@ -1,9 +1,9 @@
 """Position-prior trivial baselines of the level evaluation, and sweeps cut short (``sonoflow evaluate spine``).
 
 On the rig's protocol sweeps the levels sit at nearly the same places relative to the sweep: it
-starts within 15 mm of S1 (``simrig.sweep.SweepConfig.for_patient``), ends 10 mm past the middle of
-the T12-L1 gap (``simrig.sweep.subject_sweep_span_m``), and the spacing of the vertebrae follows the
-subject's height. A method can then score by knowing where along the sweep it is, not by reading
+starts within 15 mm of S1 (``simrig.sweep.SweepConfig.for_patient``), ends 0.3-0.95 spacings past
+the middle of the T12-L1 gap (``simrig.sweep.subject_sweep_span_m``; a fixed 10 mm before revision
+38e4ad3), and the spacing of the vertebrae follows the subject's height. A method can then score by knowing where along the sweep it is, not by reading
 the signals. Baselines that read nothing but the sweep's span, fitted on the training subjects:
 
 - :meth:`PositionPrior.from_start`: each level at the training population's mean offset from the
