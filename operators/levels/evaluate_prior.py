@@ -3,8 +3,9 @@
 On the rig's protocol sweeps the levels sit at nearly the same places relative to the sweep: it
 starts within 15 mm of S1 (``simrig.sweep.SweepConfig.for_patient``), ends 0.3-0.95 spacings past
 the middle of the T12-L1 gap (``simrig.sweep.subject_sweep_span_m``; a fixed 10 mm before revision
-38e4ad3), and the spacing of the vertebrae follows the subject's height. A method can then score by knowing where along the sweep it is, not by reading
-the signals. Baselines that read nothing but the sweep's span, fitted on the training subjects:
+38e4ad3), and the spacing of the vertebrae follows the subject's height. A method can then score
+by knowing where along the sweep it is, not by reading the signals. Baselines that read nothing
+but the sweep's span, fitted on the training subjects:
 
 - :meth:`PositionPrior.from_start`: each level at the training population's mean offset from the
   sweep start (the mean S1 offset plus the mean vertebra spacings), no learning;
