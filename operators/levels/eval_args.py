@@ -22,6 +22,8 @@ def add_train_tcn_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-fraction", type=float, default=0.2, help="training subjects held back for validation")
     p.add_argument("--sweeps", default=None, help="only sweeps whose names start with these (comma list)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--crop-mm", type=float, default=0.0,
+                   help="cut each end of a training sweep by up to this many mm at random (default 0: whole)")
 
 
 def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:

@@ -175,6 +175,16 @@ def accuracy(model: MultiStageTcn, sequences: Sequences) -> float:
     return hits / total if total else math.nan
 
 
+def _random_crop(x: Any, y: Any, crop_max: int, rng: np.random.Generator) -> tuple[Any, Any]:
+    """``x`` (1, C, N) and ``y`` (1, N) with each end cut by 1..crop_max samples with probability
+    1/2 (always keeping at least half the sequence)."""
+    n = int(y.shape[-1])
+    cut = min(crop_max, n // 4)
+    head = int(rng.integers(1, cut + 1)) if cut and rng.random() < 0.5 else 0
+    tail = int(rng.integers(1, cut + 1)) if cut and rng.random() < 0.5 else 0
+    return x[..., head:n - tail], y[..., head:n - tail]
+
+
 def train_tcn(
     sequences: Sequences,
     *,
@@ -185,15 +195,21 @@ def train_tcn(
     smoothing_weight: float = 0.0,
     validation: Sequences = (),
     progress: Callable[[int, float, float | None], None] | None = None,
+    crop_max: int = 0,
 ) -> tuple[MultiStageTcn, TrainMetrics]:
     """Train an MS-TCN on ``(signal (C, N) float32, labels (N,) int)`` sequences, one per step.
 
     Deterministic for a seed (torch's generator for the weights and dropout, numpy's for the
-    order of the sequences each epoch) on a given machine and thread count. ``progress(epoch,
-    mean loss, validation accuracy or None)`` is called after each epoch.
+    order of the sequences each epoch and the crops) on a given machine and thread count.
+    ``progress(epoch, mean loss, validation accuracy or None)`` is called after each epoch.
+    ``crop_max``: each step, each end of the sequence is, with probability 1/2, cut by 1 to
+    ``crop_max`` samples, so the network cannot learn where the levels are from where the sequence
+    starts or ends (a sweep that begins or stops elsewhere); 0: whole sequences.
     """
     if epochs < 1:
         raise TcnError(f"epochs must be at least 1, got {epochs}")
+    if crop_max < 0:
+        raise TcnError(f"crop_max must be at least 0, got {crop_max}")
     base = architecture or TcnArchitecture()
     in_channels = _check_sequences(sequences, None, base.num_classes, "training")
     if validation:
@@ -210,6 +226,8 @@ def train_tcn(
         losses = []
         for j in rng.permutation(len(data)):
             x, y = data[j]
+            if crop_max:
+                x, y = _random_crop(x, y, crop_max, rng)
             optimiser.zero_grad()
             loss = tcn_loss(model(x), y, smoothing_weight)
             loss.backward()

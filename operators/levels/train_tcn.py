@@ -127,9 +127,10 @@ def sequences_of(items: Sequence[SweepSignals], mode: str) -> list[tuple[NDArray
 
 def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, modes: Sequence[str] = MODES,
                       epochs: int = SEED_EPOCHS, seed: int = 0, val_fraction: float = 0.2,
-                      sweep_prefixes: Sequence[str] | None = None, threads: int = 1,
+                      sweep_prefixes: Sequence[str] | None = None, threads: int = 1, crop_mm: float = 0.0,
                       progress: Progress | None = None) -> dict[str, dict[str, Any]]:
     """Train one MS-TCN per mode on the cohort's training split; write ``out_dir/tcn-MODE.pt`` + JSON.
+    ``crop_mm``: cut each end of a training sweep by up to this much, at random (``tcn.train_tcn``).
 
     Returns the metadata written, by mode."""
     import torch
@@ -170,9 +171,10 @@ def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, mo
                     val_text = "" if val is None else f", validation accuracy {val:.3f}"
                     say(f"tcn {mode} epoch {epoch + 1}/{epochs}: loss {loss:.3f}{val_text}")
 
-            model, metrics = train_tcn(train_seq, epochs=epochs, seed=seed, validation=val_seq, progress=report)
+            model, metrics = train_tcn(train_seq, epochs=epochs, seed=seed, validation=val_seq, progress=report,
+                                       crop_max=round(crop_mm / 1000 / DEFAULT_SPACING_M))
             meta = {
-                "seed": seed, "epochs": epochs, "learning_rate": 5e-4,
+                "seed": seed, "epochs": epochs, "learning_rate": 5e-4, "crop_mm": crop_mm,
                 "data": {"path": str(root), "manifest_sha256": manifest_sha256(root),
                          "train_subjects": train_seeds, "val_subjects": val_seeds,
                          "train_sequences": len(train_seq), "val_sequences": len(val_seq),
@@ -209,7 +211,7 @@ def run_training(args: argparse.Namespace) -> int:
         train_from_cohort(Path(args.data), Path(args.classifier), Path(args.out), modes=modes, epochs=args.epochs,
                           seed=args.seed, val_fraction=args.val_fraction,
                           sweep_prefixes=tuple(args.sweeps.split(",")) if args.sweeps else None,
-                          threads=args.threads, progress=lambda line: print(line, flush=True))
+                          threads=args.threads, crop_mm=args.crop_mm, progress=lambda line: print(line, flush=True))
     except (DatasetError, ClassifierError, TcnError) as exc:
         print(f"error: {exc}")
         return 2

@@ -18,6 +18,7 @@ from operators.levels.tcn import (
     TcnArchitecture,
     TcnError,
     TrainMetrics,
+    _random_crop,
     dilated_conv3,
     load_tcn,
     save_tcn,
@@ -89,6 +90,33 @@ def test_training_is_reproducible_for_a_seed() -> None:
     pairs = list(zip(a.state_dict().values(), b.state_dict().values(), c.state_dict().values(), strict=True))
     assert all(torch.equal(x, y) for x, y, _ in pairs)
     assert not all(torch.equal(x, z) for x, _, z in pairs)
+
+
+def test_random_crops_cut_signal_and_labels_together_and_reproducibly() -> None:
+    n, crop = 200, 40
+    x = torch.arange(2 * n, dtype=torch.float32).reshape(1, 2, n)  # channel 0: the sample index
+    y = torch.arange(n)[None]
+    rng = np.random.default_rng(3)
+    heads, tails = [], []
+    for _ in range(400):
+        cx, cy = _random_crop(x, y, crop, rng)
+        assert torch.equal(cx[0, 0].long(), cy[0])  # the labels stay on their samples
+        head, tail = int(cy[0, 0]), n - 1 - int(cy[0, -1])
+        assert 0 <= head <= crop and 0 <= tail <= crop and cy.shape[-1] == n - head - tail
+        heads.append(head)
+        tails.append(tail)
+    assert 0.4 < np.mean(np.array(heads) == 0) < 0.6 and 0.4 < np.mean(np.array(tails) == 0) < 0.6
+    assert max(heads) == crop and max(tails) == crop
+    assert _random_crop(x[..., :8], y[..., :8], crop, rng)[1].shape[-1] >= 4  # at most a quarter off each end
+    data = _sequences(range(2))
+    a, _ = train_tcn(data, epochs=1, seed=5, crop_max=crop)
+    b, _ = train_tcn(data, epochs=1, seed=5, crop_max=crop)
+    c, _ = train_tcn(data, epochs=1, seed=5)
+    pairs = list(zip(a.state_dict().values(), b.state_dict().values(), c.state_dict().values(), strict=True))
+    assert all(torch.equal(p, q) for p, q, _ in pairs)
+    assert not all(torch.equal(p, r) for p, _, r in pairs)
+    with pytest.raises(TcnError, match="crop_max"):
+        train_tcn(data, epochs=1, seed=5, crop_max=-1)
 
 
 def test_unfolded_dilated_convolution_equals_torchs() -> None:
