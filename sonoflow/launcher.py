@@ -456,7 +456,7 @@ class Launcher:
         return ended
 
     def _settle(self, child: Child, session: zenoh.Session) -> None:
-        """Sim time: say again what the last messages of a consumer that ended cleanly said (its
+        """Sim time: say again what the last messages of an operator that ended cleanly said (its
         inputs take nothing more, its outputs have ended), since they can die with its process:
         Zenoh's close does not flush what is still queued. Seen under load: a producer waited for
         the acknowledgements, and a consumer for the end, of a process that was gone. Every data
