@@ -19,7 +19,8 @@ true spinous tip) over L5..L1:
   layout from the sweep start, the same stretched between start and end, and a TCN trained on a
   zero channel (``--tcn`` weights of mode blank);
 - the TCNs, CPD 1 Hz and the position baselines again on the sweeps cut to start (end) a seeded
-  random 0-40 mm later (earlier): a second table, whether a method depends on the sweep's ends.
+  random 0-40 mm later (earlier), and cut at both ends at once: a second table, whether a method
+  depends on the sweep's ends.
 
 Plus the classifier on the test frames (accuracy, confusion) beside the box rule and the majority
 class, the 5-fold CV report when one is given, and the scans that fail with why (BMI, force swing,
@@ -76,7 +77,8 @@ FloatArray = NDArray[np.float64]
 HEIGHT_GROUPS: tuple[str, ...] = ("<163", "163-183", ">183")
 OVERALL = "overall"
 ABLATION_CUTOFF_HZ = 1.0
-CROP_TAGS: tuple[str, ...] = (f", start cut 0-{CROP_MAX_M * 1e3:.0f} mm", f", end cut 0-{CROP_MAX_M * 1e3:.0f} mm")
+CROP_TAGS: tuple[str, ...] = tuple(f", {where} cut 0-{CROP_MAX_M * 1e3:.0f} mm"
+                                   for where in ("start", "end", "both ends"))
 """Suffixes of the rows scored on the sweeps cut short (the second level table)."""
 BAND_HZ = (0.2, 1.2)
 PEAK_MIN_DISTANCE_M = 0.015
@@ -322,7 +324,7 @@ def score_scan(scan: ScanInputs, tcn_models: Sequence[tuple[Any, str]],
     signal_free("", seed_signals, levels)
     cut_start, cut_end = crop_offsets_m(scan.subject, scan.sweep)
     plot["crop_m"] = (cut_start, cut_end)
-    for suffix, (a, b) in zip(CROP_TAGS, ((cut_start, 0.0), (0.0, cut_end)), strict=True):
+    for suffix, (a, b) in zip(CROP_TAGS, ((cut_start, 0.0), (0.0, cut_end), (cut_start, cut_end)), strict=True):
         cut, cut_fast = crop(seed_signals, start_m=a, end_m=b), crop(fast, start_m=a, end_m=b)
         scored = swept_levels(scan.truth, sweep_span_m(cut))
         for mode in ("image", "force", "fusion"):

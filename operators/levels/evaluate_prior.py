@@ -14,8 +14,8 @@ but the sweep's span, fitted on the training subjects:
 - (in ``evaluate``) an MS-TCN trained on a zero channel of the sweep's length
   (``sonoflow train tcn --modes blank``): what a network gets from the position alone.
 
-:func:`crop` cuts a sweep's signals to start (or end) a seeded random 0-40 mm later (earlier), so a
-reader sees whether a method depends on where the sweep starts and ends.
+:func:`crop` cuts a sweep's signals to start (or end, or both) a seeded random 0-40 mm later
+(earlier), so a reader sees whether a method depends on where the sweep starts and ends.
 """
 
 from __future__ import annotations

@@ -152,14 +152,15 @@ def test_quick_evaluation_writes_every_row_and_file(tiny: tuple[Path, Path], tin
                 "| Blind box rule 1 Hz | image", "| majority class", "| Position prior: start + mean spacing | none",
                 "| Position prior: start and end | none", "| TCN, start cut 0-40 mm | fusion",
                 "| CPD 1 Hz, end cut 0-40 mm | fusion",
-                "| Position prior: start + mean spacing, end cut 0-40 mm | none"):
+                "| Position prior: start + mean spacing, end cut 0-40 mm | none",
+                "| TCN, both ends cut 0-40 mm | fusion"):
         assert row in md
     assert "not run" in md  # no cross-validation report given
     with (out / "levels_table.csv").open() as f:
         table = list(csv.DictReader(f))
-    # 14 method rows on the whole sweeps (12 + the 2 position priors), 2 x 6 on the cut ones (CPD 1 Hz x 3,
-    # TCN fusion, the 2 priors), each x (3 groups + overall)
-    assert len(table) == (14 + 2 * 6) * 4
+    # 14 method rows on the whole sweeps (12 + the 2 position priors), 3 x 6 on the cut ones (start, end,
+    # both; CPD 1 Hz x 3, TCN fusion, the 2 priors), each x (3 groups + overall)
+    assert len(table) == (14 + 3 * 6) * 4
     with (out / "levels_per_scan.csv").open() as f:
         per_scan = list(csv.DictReader(f))
     whole = [r for r in per_scan if not r["method"].endswith(CROP_TAGS)]
