@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from operators.levels.dataset import load_subject
+from operators.levels.eval_args import add_train_tcn_arguments
 from operators.levels.labels import NUM_CLASSES, TruthLevels, class_labels
 from operators.levels.tcn import accuracy, load_tcn
 from operators.levels.train_tcn import run_training, sweep_signals_of, train_from_cohort
@@ -39,8 +40,10 @@ def test_sweep_signals_cover_the_sweep_with_both_channels(tmp_path: Path) -> Non
 
 
 def test_bad_mode_and_missing_data_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    args = argparse.Namespace(data=str(tmp_path / "none"), classifier=str(tmp_path / "c.pt"), out=str(tmp_path / "o"),
-                              modes="fusion", epochs=1, seed=0, val_fraction=0.2, sweeps=None, threads=1)
+    parser = argparse.ArgumentParser()
+    add_train_tcn_arguments(parser)  # the command's own options, defaults included
+    args = parser.parse_args(["--data", str(tmp_path / "none"), "--classifier", str(tmp_path / "c.pt"),
+                              "--out", str(tmp_path / "o"), "--modes", "fusion", "--epochs", "1"])
     assert run_training(args) == 2
     assert "manifest" in capsys.readouterr().out
     args.modes = "sound"
