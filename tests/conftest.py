@@ -25,6 +25,11 @@ def sonoflow_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "sonoflow.cli", *args]
 
 
+def demo_flow_text_without_record() -> str:
+    """flows/demo.yaml less its ``record`` section: a flow recorded with ``--record`` alone."""
+    return (REPO / "flows/demo.yaml").read_text().split("\nrecord:")[0]
+
+
 def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
     """Run ``sonoflow ARGS`` from the repo root and capture its output."""
     return subprocess.run(

@@ -252,10 +252,9 @@ def test_a_flow_recorded_with_the_record_flag_alone_paces_every_output_by_the_re
     from sonoflow.flow import parse_flow
     from sonoflow.node import RECORDER_WINDOW, Node
     from sonoflow.protocol import RECORDER_ID
-    from tests.conftest import REPO
+    from tests.conftest import demo_flow_text_without_record
 
-    text = (REPO / "flows/demo.yaml").read_text().split("\nrecord:")[0]
-    flow = parse_flow(text, clock="sim")
+    flow = parse_flow(demo_flow_text_without_record(), clock="sim")
     assert flow.record is None
     producer, _ = sessions
     node = Node(flow, flow.operators["source"], producer, instance=0, recorder=True)

@@ -10,6 +10,7 @@ import pytest
 from sonoflow.errors import FlowError
 from sonoflow.flow import DEFAULT_QUEUE_SIZE, Flow, load_flow, parse_flow, parse_timer, to_mermaid
 from sonoflow.messages import Image, Sample, Summary, Tick, msgtype_of
+from tests.conftest import demo_flow_text_without_record
 
 REPO = Path(__file__).resolve().parents[2]
 GOLDEN = REPO / "tests" / "flows" / "golden"
@@ -171,8 +172,7 @@ def test_long_form_inputs() -> None:
 def test_a_recorder_takes_every_key_unless_the_record_section_lists_some() -> None:
     listed = golden("valid-record.yaml")
     assert listed.records("ext/filtered") and not listed.records("recorded/filter/filtered")
-    text = (REPO / "flows/demo.yaml").read_text().split("\nrecord:")[0]  # ``--record`` only
-    unlisted = parse_flow(text)
+    unlisted = parse_flow(demo_flow_text_without_record())
     assert unlisted.record is None
     assert all(unlisted.records(key) for key in unlisted.output_types())
 
