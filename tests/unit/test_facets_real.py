@@ -15,8 +15,10 @@ import pytest
 pytestmark = pytest.mark.slow  # confidence maps of real frames (a few seconds each on a loaded core)
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "real_us"
+needs_data = pytest.mark.skipif(not DATA.exists(), reason=f"shared data not present at {DATA}")
 
 
+@needs_data
 def test_lumbar_map_lights_echoes_with_shadows_below() -> None:
     from operators.facets.real import real_bone_maps, report_rows
 
@@ -31,6 +33,7 @@ def test_lumbar_map_lights_echoes_with_shadows_below() -> None:
         assert ours["top_depth_mm"] > base["top_depth_mm"] + 5.0
 
 
+@needs_data
 def test_bone_frame_map_lies_on_one_wide_surface() -> None:
     from operators.facets.real import real_bone_maps, report_rows
 
@@ -47,5 +50,11 @@ def test_missing_data_is_named(tmp_path: Path) -> None:
 
     with pytest.raises(FileNotFoundError, match="SpineUltrasound"):
         real_bone_maps(tmp_path)
+
+
+@needs_data
+def test_a_frame_past_the_recording_is_named() -> None:
+    from operators.facets.real import real_bone_maps
+
     with pytest.raises(IndexError, match="frame 9"):
         real_bone_maps(DATA, frames=(9,))
