@@ -62,6 +62,17 @@ def baseline(cm: ConfidenceMap, image: np.ndarray) -> np.ndarray:
     return out.reshape(img.shape)
 
 
+def monai_map(image: np.ndarray, params: ConfidenceParams, repeats: int) -> tuple[float, np.ndarray | None]:
+    """MONAI's independent port (the issue's outside figure: 0.54-0.72 s), when the dev extra is in."""
+    try:
+        from monai.transforms import UltrasoundConfidenceMapTransform
+    except ImportError:
+        return float("nan"), None
+    transform = UltrasoundConfidenceMapTransform(alpha=params.alpha, beta=params.beta, gamma=params.gamma)
+    t, out = timed(lambda: transform(image[None].astype(np.float32)), repeats)
+    return t, np.asarray(out, np.float64).reshape(image.shape)
+
+
 def timed(fn: Callable[[], object], repeats: int) -> tuple[float, object]:
     times, out = [], None
     for _ in range(repeats):
@@ -275,6 +286,7 @@ def main() -> None:
     t_base, ref_out = timed(lambda: baseline(maps["nd"], image), args.repeats)
     t_lu, lu_out = timed(lambda: ConfidenceMap(params, "splu")(image), args.repeats)
     ref, lu = np.asarray(ref_out), np.asarray(lu_out)
+    t_monai, monai_out = monai_map(image, params, args.repeats)
     frames = alternating({o: (lambda m=m: m(image)) for o, m in maps.items()}, args.repeats * 2)  # type: ignore[misc]
     numeric = alternating({o: (lambda m=m: cholmod.numeric(m._sp, m._symbolic)) for o, m in maps.items()},  # type: ignore[misc]
                           args.repeats * 2)
@@ -292,6 +304,11 @@ def main() -> None:
     print(f"{'method':62s} {'median':>8s} {'min':>8s} {'max err':>9s} {'CPU med':>8s}")
     print(f"{'baseline: scipy spsolve, default ordering':62s} {t_base:8.1f} {'':8s} {0:9.1e}")
     print(f"{'SuperLU, MMD_AT_PLUS_A ordering':62s} {t_lu:8.1f} {'':8s} {np.abs(lu - ref).max():9.1e}")
+    if monai_out is None:
+        print(f"{'MONAI UltrasoundConfidenceMapTransform':62s} (not installed: pip install -e '.[dev]')")
+    else:
+        print(f"{'MONAI UltrasoundConfidenceMapTransform (outside baseline)':62s} {t_monai:8.1f} {'':8s} "
+              f"{np.abs(monai_out - ref).max():9.1e}")
     labels: dict[Ordering, str] = {"amd": "old: fixed pattern + CHOLMOD (its AMD), symbolic reused",
                                    "nd": "new: the same with the grid nested dissection"}
     for o in ("amd", "nd"):

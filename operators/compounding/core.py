@@ -6,12 +6,14 @@ over the 8 around it with trilinear weights, PLUS's ``LINEAR``; holes are filled
 pixel under it, weighted by ``1 - distance / radius``). Modes: mean, max, latest, and
 confidence-weighted (weights, e.g. a confidence map, scale each pixel's vote).
 
-Speed: a sum does not care about order, so the mean and confidence modes keep each frame's votes
-(voxel index, value, weight) and add ~64 frames at once with one ``bincount`` over the grid. Max and
-latest reduce a frame in a small local grid instead: a frame is a plane, so along the grid axis
-closest to its normal it spans only a few voxels per column. Both avoid ``np.add.at`` and a
-grid-sized ``bincount`` per frame, the slow parts of a plain numpy scatter
-(benchmarks/bench_compounding.py).
+Speed: a frame is a plane, so along the grid axis closest to its normal it spans only a few voxels
+per column; every mode reduces a frame's votes in that small local grid (a ``bincount`` that fits in
+cache for sums, ``maximum.at`` or assignment for max and latest) and touches only the voxels it hit.
+Trilinear sums keep each frame's votes and add ~64 frames at once with one ``bincount`` over the
+grid (the 8 corners are shifted copies of one index array). Both avoid ``np.add.at`` and a
+grid-sized ``bincount`` per frame, the slow parts of a plain numpy scatter; a grid-sized
+``bincount`` over many frames, which the nearest sums used before, is 2.3x slower than the local
+grid for 256x256 frames into 200^3 (benchmarks/bench_compounding.py).
 
 Coordinates: ``world_from_image`` maps a pixel ``[col, row, 0, 1]`` to mm in the reference frame
 (PLUS's ImageToReference); voxel ``(i, j, k)`` has its centre at ``origin_mm + (i, j, k) * spacing_mm``
@@ -187,9 +189,6 @@ class Compounder:
                 return 0
             lo = [int(a.min()) for a in ijk]
             hi = [int(a.max()) for a in ijk]
-        if self.mode in ("mean", "confidence"):
-            return self._defer((ijk[0] * self._strides[0] + ijk[1] * self._strides[1] + ijk[2]).astype(np.int32),
-                               vals, wts)
         ai, aj, ak, normal = self._plane_axis(vfi)
         gi, gj, gk = ijk[ai], ijk[aj], ijk[ak]
         i0, j0 = lo[ai], lo[aj]
@@ -205,18 +204,23 @@ class Compounder:
         depth = int(dk.max()) - dk_lo + 1
         local = ((gi - i0) * nj + (gj - j0)) * depth + (dk - dk_lo)
         nbins = (hi[ai] - i0 + 1) * nj * depth
-        if self.mode == "max":
+        if self.mode in ("mean", "confidence"):
+            weight = np.bincount(local, wts, nbins).astype(np.float32)
+            total = np.bincount(local, vals if wts is None else vals * wts, nbins).astype(np.float32)
+            hit = np.flatnonzero(weight > 0)
+            reduced_v, reduced_w = total[hit], weight[hit]
+        elif self.mode == "max":
             best = np.full(nbins, -np.inf, np.float32)
             np.maximum.at(best, local, vals)
             hit = np.flatnonzero(best > -np.inf)
-            reduced_v, reduced_w = best[hit], np.ones(hit.size)
+            reduced_v, reduced_w = best[hit], np.ones(hit.size, np.float32)
         else:  # latest: assignment keeps the last of duplicates within the frame
             last = np.zeros(nbins, np.float32)
             seen = np.zeros(nbins, bool)
             last[local] = vals
             seen[local] = True
             hit = np.flatnonzero(seen)
-            reduced_v, reduced_w = last[hit], np.ones(hit.size)
+            reduced_v, reduced_w = last[hit], np.ones(hit.size, np.float32)
         hit = hit.astype(np.int64)
         li, rem = np.divmod(hit, nj * depth)
         lj, lk = np.divmod(rem, depth)
@@ -314,8 +318,8 @@ class Compounder:
         if w is not None:
             weight = weight * sample(w)
         lin = (vox[0] * self._strides[0] + vox[1] * self._strides[1] + vox[2]).astype(np.int64)
-        if self.mode in ("mean", "confidence"):
-            return self._defer(lin.astype(np.int32), vals.astype(np.float32), weight.astype(np.float32))
+        if self.mode in ("mean", "confidence"):  # one candidate per voxel: its sums need no reduction
+            return self._apply_unique(lin, (vals * weight).astype(np.float32), weight.astype(np.float32))
         return self._apply_unique(lin, vals.astype(np.float32), np.ones_like(vals))
 
     # -- reading out ----------------------------------------------------------------------------------

@@ -78,15 +78,20 @@ def check_image(image: NDArray[np.generic]) -> F64:
 
 
 def sink_columns(image: F64, sink: Sink) -> NDArray[np.intp]:
-    """Columns of the last row that are sinks: every one, the middle one, or the darkest ones."""
+    """Columns of the last row that are sinks: every one, the middle one, or the darkest ones.
+
+    ``min`` leaves out a tenth of the row at each edge, as MONAI's ``UltrasoundConfidenceMap`` (the
+    reference for the sink modes the MATLAB code lacks) does: a row's edges are often outside the
+    imaged sector and darkest for that reason alone."""
     cols = image.shape[1]
     if sink == "all":
         return np.arange(cols)
     if sink == "mid":
         return np.array([cols // 2])
     if sink == "min":
-        last = image[-1]
-        return np.flatnonzero(last == last.min())
+        edge = int(cols * 0.1)
+        middle = image[-1, edge:cols - edge]
+        return np.flatnonzero(middle == middle.min()) + edge
     raise ValueError(f"sink must be 'all', 'mid', 'min' or a mask, got {sink!r}")
 
 

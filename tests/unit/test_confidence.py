@@ -47,7 +47,8 @@ def test_cholmod_and_superlu_agree_and_sinks_change_the_map(neck: tuple[np.ndarr
     masked = confidence_map(small, 2.0, 90.0, 0.03, sink_mask=mask)
     assert (masked[mask] == 0).all() and masked[-1, 0] > 0
     lowest = confidence_map(small, 2.0, 90.0, 0.03, sink="min")
-    assert (lowest[-1] == 0).sum() == (small[-1] == small[-1].min()).sum()
+    middle = small[-1, 9:-9]  # a tenth of the 96 columns left out at each edge
+    assert (lowest[-1] == 0).sum() == (middle == middle.min()).sum() and (lowest[-1, :9] > 0).all()
 
 
 def test_stream_reuses_the_analysis_and_follows_the_shape() -> None:
