@@ -12,6 +12,17 @@ SEED_EPOCHS = 110
 """The seed's TCN epochs (ch. 6.2.7)."""
 
 
+def millimetres_at_least_0(text: str) -> float:
+    """An argparse type: a length in mm, 0 or more (argparse names the option in its message)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of mm: {text!r}") from None
+    if not value >= 0:  # also refuses NaN
+        raise argparse.ArgumentTypeError(f"must be at least 0 mm, got {text}")
+    return value
+
+
 def add_train_tcn_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="cohort directory from `sonoflow dataset spine`")
     p.add_argument("--classifier", required=True, help="classifier weights (.pt with .json beside)")
@@ -22,7 +33,7 @@ def add_train_tcn_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-fraction", type=float, default=0.2, help="training subjects held back for validation")
     p.add_argument("--sweeps", default=None, help="only sweeps whose names start with these (comma list)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    p.add_argument("--crop-mm", type=float, default=0.0,
+    p.add_argument("--crop-mm", type=millimetres_at_least_0, default=0.0,
                    help="cut each end of a training sweep by up to this many mm at random (default 0: whole)")
 
 

@@ -49,6 +49,10 @@ def test_bad_mode_and_missing_data_are_refused(tmp_path: Path, capsys: pytest.Ca
     args.modes = "sound"
     assert run_training(args) == 2
     assert "unknown modes" in capsys.readouterr().out
+    for bad in ("-5", "nan", "forty"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--data", "d", "--classifier", "c", "--out", "o", "--crop-mm", bad])
+        assert "argument --crop-mm" in capsys.readouterr().err
 
 
 @pytest.mark.slow
