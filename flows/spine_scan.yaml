@@ -55,8 +55,14 @@ operators:
     use: operators.levels.ops:LevelFusion
     config: {method: cpd, signals: fusion}
     inputs:
-      force: force/spatial
-      probability: probability/spatial
+      # Each processor speaks on `spatial` only when the probe passes a new grid point: at the sweep's
+      # end one signal's last sample would wait for the other's stream to end (0.5 s). Its per-sample
+      # `signal` (the clock, read for its stamps) is lagged with it as one producer's inputs, so it
+      # vouches that nothing earlier is coming. The same 1 us lag on both keeps their order.
+      force: {source: force/spatial, lag_ms: 0.001}
+      probability: {source: probability/spatial, lag_ms: 0.001}
+      force_clock: {source: force/signal, lag_ms: 0.001}
+      probability_clock: {source: probability/signal, lag_ms: 0.001}
       # The zero-phase signals come once, at the end: in stamp order they would hold every live
       # update back until then. Lagged an hour, they are taken after the sweep's live samples and
       # hold nothing back (benchmarks/bench_level_latency.py).

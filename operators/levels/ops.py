@@ -454,7 +454,11 @@ class LevelFusion(Operator):
             return self
 
     inputs = {"force": SpatialSample, "probability": SpatialSample, "force_final": SpatialSignal,
-              "probability_final": SpatialSignal}
+              "probability_final": SpatialSignal, "force_clock": Sample, "probability_clock": Sample}
+    """``*_clock`` (optional): a processor's per-sample ``signal``, read for its stamps alone. Wired as
+    lagged inputs of the same producer as ``force`` / ``probability``, they advance those inputs'
+    watermark when the probe passes no new grid point, so the last grid point's sample is not held
+    until the other signal's stream ends (flows/spine_scan.yaml; docs/levels.md, Performance)."""
     outputs = {"levels": LevelEstimate, "status": SignalStatus}
 
     def setup(self, ctx: Context) -> None:
@@ -482,6 +486,8 @@ class LevelFusion(Operator):
         self._spacing_m: float | None = None
 
     def on_input(self, port: str, msg: Any, ctx: Context) -> Yields:
+        if port.endswith("_clock"):
+            return  # its stamp has done its work in the merge
         stamp_ns = stamp_ns_of(msg) or 0
         self._last_ns = max(self._last_ns, stamp_ns)
         name = port.removesuffix("_final")

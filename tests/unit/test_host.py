@@ -189,3 +189,43 @@ def test_ticks_past_the_end_of_the_data_are_not_delivered() -> None:
     assert host.finished
     summary = host.stop()[0][1]
     assert (summary.frames, summary.samples) == (2, 1)  # frames at 0 and 10 precede the last sample
+
+
+def _spine_fusion_merge(*, clocks: bool) -> StampMerge:
+    """The fusion's merge as flows/spine_scan.yaml wires it (``clocks=False``: without the clock inputs
+    and with the spatial inputs unlagged, the wiring before them)."""
+    from pathlib import Path
+
+    from sonoflow.flow import load_flow
+
+    flow = load_flow(Path(__file__).resolve().parents[2] / "flows" / "spine_scan.yaml")
+    inputs = {p: i for p, i in flow.operators["fusion"].inputs.items() if clocks or not p.endswith("_clock")}
+    lags = {p: (i.lag_ns, i.operator or i.source) for p, i in inputs.items()
+            if i.lag_ns and (clocks or p.endswith("_final"))}
+    return StampMerge(list(inputs), lags=lags)
+
+
+@pytest.mark.parametrize("clocks", [True, False])
+def test_the_spine_flows_clocks_release_the_last_grid_point_before_the_other_signal_ends(clocks: bool) -> None:
+    """At the sweep's end the force's last grid sample (12.66 s) comes before the probability's
+    (12.692 s) and the force speaks on ``spatial`` no more; its per-sample ``signal`` (100 Hz) must
+    let the probability's sample through once it passes 12.692 s, not the end of its stream 0.5 s
+    later."""
+    merge = _spine_fusion_merge(clocks=clocks)
+    ms = 1_000_000
+
+    def push(*items: tuple[str, int]) -> list[str]:
+        for port, stamp_ms in items:
+            if clocks or not port.endswith("_clock"):
+                merge.push(port, stamp_ms * ms, f"{port} {stamp_ms}")
+        return [item for _, item in merge.pop_ready()]
+
+    first = push(("force_clock", 12_660), ("force", 12_660), ("probability_clock", 12_692), ("probability", 12_692),
+                 ("force_clock", 12_670))
+    assert first == (["force 12660", "force_clock 12660"] if clocks else ["force 12660"])
+    if clocks:  # the force may still bring a grid sample before 12.692 s until a later clock says not
+        assert push(("force_clock", 12_700)) == ["force_clock 12670", "probability 12692"]
+    else:  # held until the force's stream ends
+        assert push() == []
+        merge.end("force")
+        assert [item for _, item in merge.pop_ready()] == ["probability 12692"]
