@@ -20,7 +20,7 @@ from sonoflow.messages import msgtype_of, stamp_ns_of
 from sonoflow.operator import Context, Emitted, Operator, Source, derive_rng
 
 if TYPE_CHECKING:
-    from sonoflow.flow import OperatorSpec
+    from sonoflow.flow import InputSpec, OperatorSpec
 
 Output = tuple[str, Any]
 
@@ -321,6 +321,11 @@ class SourceRunner:
         return not self._thread.is_alive()
 
 
+def lagged_inputs(inputs: Mapping[str, InputSpec]) -> dict[str, tuple[int, str]]:
+    """Port -> (lag in ns, producer) of the lagged ones: what a :class:`StampMerge` takes as ``lags``."""
+    return {p: (i.lag_ns, i.operator or i.source) for p, i in inputs.items() if i.lag_ns}
+
+
 def host_for(spec: OperatorSpec, *, seed: int, log: logging.Logger | None = None) -> OperatorHost:
     """The host of one operator of a flow, wired as the flow says (live, replay and tests alike)."""
     return OperatorHost(
@@ -330,7 +335,7 @@ def host_for(spec: OperatorSpec, *, seed: int, log: logging.Logger | None = None
         seed=seed,
         wired_inputs=list(spec.inputs),
         unordered_inputs=[p for p, i in spec.inputs.items() if not i.ordered],
-        lagged_inputs={p: (i.lag_ns, i.operator or i.source) for p, i in spec.inputs.items() if i.lag_ns},
+        lagged_inputs=lagged_inputs(spec.inputs),
         timer_inputs=[p for p, i in spec.inputs.items() if i.kind == "timer"],
         log=log,
     )

@@ -33,9 +33,9 @@ class LevelCounter:
         self.force = OperatorHost(ForceProcessor, operator_id="force", config=force or FORCE_CONFIG, seed=seed)
         self.probability = OperatorHost(ProbabilityProcessor, operator_id="probability",
                                         config=probability or PROBABILITY_CONFIG, seed=seed)
-        # The clock inputs are for a fusion fed through a flow's merge; here finish() ends its inputs.
+        # The clock inputs serve a fusion fed through a flow's merge; here nothing feeds or ends them.
         self.fusion = OperatorHost(LevelFusion, operator_id="fusion", config=fusion or FUSION_CONFIG, seed=seed,
-                                   wired_inputs=["force", "probability", "force_final", "probability_final"])
+                                   wired_inputs=[p for p in LevelFusion.inputs if not p.endswith("_clock")])
         for host in (self.force, self.probability, self.fusion):
             host.setup()
         self.statuses: list[dict[str, str]] = []

@@ -7,6 +7,7 @@ alpha / beta / gamma, the ``mid``, ``min`` and mask sinks, and real frames of a 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -52,8 +53,7 @@ def test_our_map_is_monais(name: str, sink: str, params: ConfidenceParams) -> No
     if sink == "mask":
         mask = np.zeros(image.shape, bool)
         mask[-image.shape[0] // 4:, image.shape[1] // 3: image.shape[1] // 2] = True
-    ours = ConfidenceMap(ConfidenceParams(params.alpha, params.beta, params.gamma,
-                                          "all" if sink == "mask" else sink)).map64(image, mask)  # type: ignore[arg-type]
+    ours = ConfidenceMap(replace(params, sink="all" if sink == "mask" else sink)).map64(image, mask)  # type: ignore[arg-type]
     theirs = _monai(image, params, sink, mask)
     assert ours.std() > 0.05, "a real map, not a constant"
     assert float(np.abs(ours - theirs).max()) < 1e-8, (name, sink, params)  # measured 8e-13..7e-11

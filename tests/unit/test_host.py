@@ -12,7 +12,7 @@ from operators.butterworth import ButterworthFilter, design_butterworth
 from operators.demo import DemoSource, SummarySink
 from sonoflow.errors import OperatorError
 from sonoflow.harness import run_operator
-from sonoflow.host import OperatorHost, StampMerge
+from sonoflow.host import OperatorHost, StampMerge, lagged_inputs
 from sonoflow.messages import Sample, header, image_from_array
 from sonoflow.operator import Context, Operator, derive_rng
 
@@ -200,8 +200,7 @@ def _spine_fusion_merge(*, clocks: bool) -> StampMerge:
 
     flow = load_flow(Path(__file__).resolve().parents[2] / "flows" / "spine_scan.yaml")
     inputs = {p: i for p, i in flow.operators["fusion"].inputs.items() if clocks or not p.endswith("_clock")}
-    lags = {p: (i.lag_ns, i.operator or i.source) for p, i in inputs.items()
-            if i.lag_ns and (clocks or p.endswith("_final"))}
+    lags = {p: lag for p, lag in lagged_inputs(inputs).items() if clocks or p.endswith("_final")}
     return StampMerge(list(inputs), lags=lags)
 
 
