@@ -67,6 +67,7 @@ STATUS_PERIOD_S = 0.5
 TRACEBACK_BEGIN = "--- traceback of operator "
 TRACEBACK_END = "--- end of traceback ---"
 START_WAIT_S = 120.0
+FAILED_HAND_OVER_S = 10.0
 RECORDER_WINDOW = 512
 """Sim time: how many messages of one key a publisher may be ahead of the recorder's writer."""
 LATENESS_NS = 5_000_000
@@ -355,6 +356,19 @@ class Node:
             pub.wait_taken()
         self.state = "done"
         self.publish_status(force=True)
+
+    def hand_over_after_failure(self, timeout_s: float) -> None:
+        """Sim time, a failed instance: wait (at most ``timeout_s`` in all) until the consumers
+        have taken what it already put, which closing the session would otherwise drop from
+        Zenoh's queue (lost from the recording under load). Its restart resends nothing of it."""
+        if not self.sim:
+            return
+        deadline = time.monotonic() + timeout_s
+        for key, pub in self.publishers.items():
+            if not pub.wait_taken(max(0.0, deadline - time.monotonic())):
+                self.log.warning("failed instance closes with %s not taken by every consumer within %.0f s",
+                                 key, timeout_s)
+                return
 
     # -- sim time ---------------------------------------------------------------------------------
     def _run_sim(self, stop_event: threading.Event) -> None:
@@ -647,6 +661,7 @@ def main(argv: list[str] | None = None) -> int:
         if node is not None:
             node.state = "failed"
             node.publish_status(force=True, error=f"{type(exc).__name__}: {exc}")
+            node.hand_over_after_failure(FAILED_HAND_OVER_S)
         return EXIT_SETUP_FAILED if phase == "setup" else EXIT_FAILED
     finally:
         if node is not None:

@@ -15,6 +15,7 @@ import json
 import socket
 import struct
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -243,9 +244,12 @@ class _Credit:
                 return consumer
         return None
 
-    def wait(self, ready: Callable[[], str | None], serve: Callable[[], None]) -> bool:
-        """Wait until ``ready()`` names no one to wait for; False if the flow stops first."""
+    def wait(self, ready: Callable[[], str | None], serve: Callable[[], None],
+             timeout_s: float | None = None) -> bool:
+        """Wait until ``ready()`` names no one to wait for; False if the flow stops, or
+        ``timeout_s`` passes, first."""
         waited_s = 0.0
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             with self.cond:
                 who = ready()
@@ -255,7 +259,7 @@ class _Credit:
                     self.cond.wait(0.05)
                     waited_s += 0.05
             serve()
-            if self.control.abort():
+            if self.control.abort() or (deadline is not None and time.monotonic() >= deadline):
                 return False
             if waited_s >= 0.5:
                 waited_s = 0.0
@@ -319,18 +323,22 @@ class SequencedPublisher:
         self.ended = True
         put_end(self._session, self.key, self.msgtype, sequence=self.sequence, instance=self._instance)
 
-    def wait_taken(self) -> None:
+    def wait_taken(self, timeout_s: float | None = None) -> bool:
         """Sim time, after ``end``: wait until every consumer has taken the whole stream, so one
         that restarts on the way still gets what it missed from this process. End every stream of
-        a process before waiting on any: a consumer may need another one's end to go on."""
+        a process before waiting on any: a consumer may need another one's end to go on.
+
+        Also before a failed process closes: what it put may still be in Zenoh's queue, and
+        closing the session does not flush it. False if ``timeout_s`` passed first."""
         credit = self._credit
-        if credit is not None:
-            final = self.sequence
+        if credit is None:
+            return True
+        final = self.sequence
 
-            def waiting() -> str | None:
-                return next((c for c, seq in credit.acked.items() if seq < final), None)
+        def waiting() -> str | None:
+            return next((c for c, seq in credit.acked.items() if seq < final), None)
 
-            credit.wait(waiting, self._serve_while_waiting)
+        return credit.wait(waiting, self._serve_while_waiting, timeout_s)
 
     def serve(self) -> None:
         """Re-send what restarted consumers had not taken (called on the publishing thread)."""

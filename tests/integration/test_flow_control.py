@@ -146,6 +146,20 @@ def test_nobody_waits_for_a_consumer_that_has_ended(sessions: Sessions) -> None:
     pub.undeclare()
 
 
+def test_a_bounded_wait_for_the_takers_gives_up_or_returns_once_all_is_acknowledged(sessions: Sessions) -> None:
+    """What a failed instance does before it closes: wait, at most so long, for its consumers."""
+    producer, consumer = sessions
+    pub = SequencedPublisher(producer, KEY, TYPE, flow_control=FlowControl(NS, {"c": 8}))
+    for _ in range(3):
+        pub.put(b"z")
+    assert not pub.wait_taken(timeout_s=0.2)  # nobody acknowledged: gives up
+    _ack(consumer, "c", KEY, Ack(0, 2, 0))
+    assert not pub.wait_taken(timeout_s=0.2)  # 3 is still not taken
+    _ack(consumer, "c", KEY, Ack(0, 3, 0))
+    assert pub.wait_taken(timeout_s=10.0)
+    pub.undeclare()
+
+
 def test_while_one_key_waits_the_process_still_re_sends_on_its_other_keys(sessions: Sessions) -> None:
     """The deadlock this prevents: a source waits for consumer A of its images, A waits for the
     filter, and the restarted filter waits for the source to re-send its samples."""
