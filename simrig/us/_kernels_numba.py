@@ -174,11 +174,11 @@ def speckle_points(  # pragma: no cover - compiled; checked against the numpy pa
                 column = xv * inv_f
                 column += offset
                 column = np.float32(np.floor(column))
-                # The numpy path's brick stagger is ``golden - np.floor(golden, out=golden)``,
-                # which floors ``golden`` in place before the subtraction: always 0.  Kept so
-                # (the same images); see the report of issue 9's speed work.
+                golden = column * np.float32(0.618034)
+                stagger = golden - np.float32(np.floor(golden))
                 wave *= inv_f
                 wave += offset
+                wave += stagger
                 fz = np.uint64(np.int64(np.int32(wave)) & np.int64(0xFFFFFFFF))
                 fx = np.uint64(np.int64(np.int32(column)) & np.int64(0xFFFFFFFF))
                 bucket = _hash32(fx, np.uint64(0), fz, fseed32) >> np.uint64(24)

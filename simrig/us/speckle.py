@@ -166,7 +166,7 @@ def _fascicle_bucket(
     column += offset
     np.floor(column, out=column)
     golden = column * np.float32(0.618034)
-    stagger = golden - np.floor(golden, out=golden)
+    stagger = golden - np.floor(golden)  # the fractional part, in [0, 1): a golden-ratio brick offset
     wave *= inv_f
     wave += offset
     wave += stagger
