@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, replace
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import NDArray
+
+from simrig.kernels import switched_on
 
 FloatArray = NDArray[np.float64]
 Float32Array = NDArray[np.float32]
@@ -81,6 +84,19 @@ def set_where(labels: LabelArray, value: LabelArray | np.int8, where: BoolArray)
     step = np.subtract(value, labels, dtype=np.int8)
     step *= where
     labels += step
+
+
+def lookup_kernels_enabled() -> bool:
+    """Whether :meth:`PrimitiveSet.labels_all` runs its compiled kernel: the emulator's switch
+    (``SIMRIG_US_KERNELS=numpy`` keeps the numpy path), since the lookup is part of its frame."""
+    return switched_on("SIMRIG_US_KERNELS")
+
+
+@functools.cache
+def lookup_kernel() -> ModuleType:
+    from simrig.anatomy import _lookup_numba
+
+    return _lookup_numba
 
 
 class PrimitiveSet:
@@ -163,6 +179,15 @@ class PrimitiveSet:
         cells = self.cells
         shape = x.shape
         xf, yf, zf = (a.reshape(-1) for a in (x, y, z))
+        if lookup_kernels_enabled():
+            out = np.empty(xf.size, dtype=np.int8)
+            lookup_kernel().cell_labels(
+                *(np.ascontiguousarray(a, dtype=np.float32) for a in (xf, yf, zf)),
+                cells.origin_m, cells.inv_cell, *cells.shape, cells.labels, cells.mixed_cells,
+                cells.base_labels, cells.test_start, cells.test_prim, cells.test_level, cells.test_label,
+                self._centres, self._axes, self._limits, self._half_inv_r, out,
+            )
+            return out.reshape(shape)
         flat = cells.index(xf, yf, zf)
         out = np.take(cells.labels, flat, mode="wrap")
         mixed = np.flatnonzero(out < 0)

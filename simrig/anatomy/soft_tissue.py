@@ -24,11 +24,13 @@ per sample.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from simrig.anatomy.primitives import lookup_kernel, lookup_kernels_enabled
 from simrig.anatomy.tissues import TissueId
 
 FloatArray = NDArray[np.float64]
@@ -102,6 +104,8 @@ class SoftTissue:
         column of a 2-D grid whose ``y`` is exactly constant along the other axis (a transverse
         frame); the broadcast values are the same bits as a gather per point.
         """
+        if lookup_kernels_enabled():
+            return self._labels_compiled(x, y, z)
         p = self.params
         rows = self.rows(_reduced(y))
         dx = np.subtract(x, self._gather("midline_x", rows))
@@ -169,6 +173,36 @@ class SoftTissue:
             lig = (z.reshape(-1)[near_mid] > floor) & (depth.reshape(-1)[near_mid] >= fat_bottom)
             labels.reshape(-1)[near_mid[lig]] = TissueId.LIGAMENT
         return labels, depth
+
+
+    def _labels_compiled(self, x: Float32Array, y: Float32Array, z: Float32Array) -> tuple[LabelArray, Float32Array]:
+        """:meth:`labels` by the compiled kernel (:mod:`simrig.anatomy._lookup_numba`), same bits."""
+        shape = x.shape
+        flat = [np.ascontiguousarray(a, dtype=np.float32).reshape(-1) for a in np.broadcast_arrays(x, y, z)]
+        labels = np.empty(flat[0].size, dtype=np.int8)
+        depth = np.empty(flat[0].size, dtype=np.float32)
+        lookup_kernel().soft_labels(*flat, self._y0, self._inv_step, self._table, self._has_bump, self._has_septa,
+                                    self._consts, _KERNEL_IDS, labels, depth)
+        return labels.reshape(shape), depth.reshape(shape)
+
+    @functools.cached_property
+    def _table(self) -> Float32Array:
+        return np.ascontiguousarray(np.stack(self._cols))
+
+    @functools.cached_property
+    def _consts(self) -> Float32Array:
+        """The scalars of :meth:`labels`, rounded to float32 as it rounds them, in the kernel's order."""
+        p = self.params
+        return np.array([
+            -1.0 / (2.5 * p.bump_sigma_x_m) ** 2, 0.5 / p.back_radius_m, p.skin_m, p.skin_m + p.fat_m,
+            p.skin_m + p.fat_m + p.fascia_m, -p.multifidus_slope, p.erector_x_m, p.septum_half_m,
+            p.septum2_below_m, p.ligament_half_width_m,
+        ], dtype=np.float32)
+
+
+#: Tissue ids the kernel adds and sets, in its order.
+_KERNEL_IDS = np.array([TissueId.AIR, TissueId.FAT, TissueId.FASCIA, TissueId.MULTIFIDUS, TissueId.ERECTOR_SPINAE,
+                        TissueId.MUSCLE, TissueId.LIGAMENT, TissueId.FAT_SEPTUM], dtype=np.int8)
 
 
 def _add(labels: LabelArray, where: NDArray[np.bool_], step: int) -> None:

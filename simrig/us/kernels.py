@@ -11,7 +11,8 @@ process; ``exp`` and ``sin`` are left to numpy (its float32 SIMD routines and th
 the last bit now and then), so the bytes are the numpy path's.
 
 The numpy path stays: it runs where numba is not installed, and with ``SIMRIG_US_KERNELS=numpy``
-in the environment (for benchmarks and for checking one against the other).  Compiled code is
+in the environment (for benchmarks and for checking one against the other).  The same switch
+governs the anatomy's lookups that every frame makes (:mod:`simrig.anatomy._lookup_numba`).  Compiled code is
 cached on disk next to this file (``__pycache__``), so only the first process after an install
 or an edit pays the compile.
 """

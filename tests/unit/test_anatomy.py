@@ -12,6 +12,7 @@ from simrig.anatomy.population import (
     fat_thickness_m,
     population_markdown,
 )
+from simrig.anatomy.primitives import lookup_kernels_enabled
 from simrig.anatomy.tissues import ACOUSTIC_RANGES
 from simrig.anatomy.vertebra import draw_spine
 from simrig.patient import LUMBAR_LEVELS, Patient, TissueId
@@ -220,10 +221,18 @@ def test_the_planner_follows_the_subject_unless_told_a_length() -> None:
     assert fixed_ys[0] == 0.0 and max(fixed_ys) == pytest.approx(0.030, abs=1e-9)
 
 
+@pytest.mark.parametrize("path", ["numba", "numpy"])
 @pytest.mark.parametrize("seed", [3, 7])
-def test_the_cell_grid_lookup_gives_the_labels_of_the_primitive_tests(seed: int) -> None:
-    """The precomputed cells (labels_all) agree point for point with testing every primitive
-    (labels_at), on random points of the whole grid and on dense lines through the bones."""
+def test_the_cell_grid_lookup_gives_the_labels_of_the_primitive_tests(
+    seed: int, path: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The precomputed cells (labels_all, compiled kernel or numpy path) agree point for point with
+    testing every primitive (labels_at), on random points of the whole grid and on dense lines
+    through the bones."""
+    if path == "numba":
+        pytest.importorskip("numba")
+    monkeypatch.setenv("SIMRIG_US_KERNELS", path)
+    assert lookup_kernels_enabled() == (path == "numba")
     p = Patient.from_seed(seed)
     cells = p.solids.cells
     rng = np.random.default_rng(seed)
@@ -241,3 +250,29 @@ def test_the_cell_grid_lookup_gives_the_labels_of_the_primitive_tests(seed: int)
     assert np.array_equal(fast, p.solids.labels_at(gx, gy, gz, p.solids.all))
     assert len(np.unique(fast)) >= 4  # the grid does meet several solids
     assert (cells.labels < 0).mean() < 0.15  # most cells are decided
+
+
+def test_the_compiled_soft_tissue_lookup_gives_the_numpy_paths_labels_and_depth(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Random points over the whole back (every layer, compartment, septum and ligament), with
+    NaN and infinite coordinates: the same labels and the same depth bits by either path."""
+    pytest.importorskip("numba")
+    p = Patient.from_seed(11)
+    rng = np.random.default_rng(11)
+    n = 100_000
+    x = rng.uniform(-0.09, 0.09, n).astype(np.float32)
+    y = rng.uniform(-0.1, 0.35, n).astype(np.float32)
+    z = rng.uniform(-0.12, 0.03, n).astype(np.float32)
+    x[:3], y[3:6], z[6:9], y[9], y[10] = np.nan, np.nan, np.nan, np.inf, -np.inf
+    found = {}
+    for path in ("numba", "numpy"):
+        monkeypatch.setenv("SIMRIG_US_KERNELS", path)
+        with np.errstate(invalid="ignore"):
+            labels, depth = p.soft.labels(x, y, z)
+        found[path] = (labels, depth.view(np.uint32))
+    assert np.array_equal(found["numba"][0], found["numpy"][0])
+    assert np.array_equal(found["numba"][1], found["numpy"][1])
+    assert set(np.unique(found["numpy"][0])) >= {int(t) for t in (
+        TissueId.AIR, TissueId.SKIN, TissueId.FAT, TissueId.FASCIA, TissueId.MULTIFIDUS,
+        TissueId.ERECTOR_SPINAE, TissueId.MUSCLE, TissueId.LIGAMENT, TissueId.FAT_SEPTUM)}
