@@ -174,7 +174,6 @@ class SoftTissue:
             labels.reshape(-1)[near_mid[lig]] = TissueId.LIGAMENT
         return labels, depth
 
-
     def _labels_compiled(self, x: Float32Array, y: Float32Array, z: Float32Array) -> tuple[LabelArray, Float32Array]:
         """:meth:`labels` by the compiled kernel (:mod:`simrig.anatomy._lookup_numba`), same bits."""
         shape = x.shape
