@@ -62,7 +62,7 @@ def cmd_train_facets_heatmap(args: argparse.Namespace) -> int:
     try:
         cfg = quick_heatmap_config(args.seed) if args.quick else HeatmapTrainConfig(seed=args.seed)
         overrides = {k: v for k, v in (("epochs", args.epochs), ("threads", args.threads), ("width", args.width),
-                                       ("stride", args.stride)) if v is not None}
+                                       ("stride", args.stride), ("arch", args.arch)) if v is not None}
         cfg = replace(cfg, **overrides)
         meta = train_heatmap_and_save(Path(args.data), Path(args.out), cfg,
                                       progress=lambda line: print(line, flush=True))
@@ -175,7 +175,9 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     t.add_argument("--quick", action="store_true",
                    help="frame: the small CNN for 6 epochs at lr 0.002 (about a minute on one core); heatmap: width 8, "
                         "12 epochs at lr 0.003")
-    t.add_argument("--arch", choices=["resnet18", "small"], default=None, help="default resnet18 (quick: small)")
+    t.add_argument("--arch", choices=["resnet18", "small", "unet-small", "fcn_resnet50", "fcn_resnet101"], default=None,
+                   help="frame: resnet18 (default) or small (quick's); heatmap: unet-small (default) or torchvision's "
+                        "fcn_resnet50 / fcn_resnet101 (the seed's, from scratch)")
     t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 6); heatmap 12")
     t.add_argument("--width", type=int, default=None, help="heatmap: U-Net channels at full resolution (default 16)")
     t.add_argument("--stride", type=int, default=None,

@@ -348,6 +348,7 @@ def generate_dataset(out_dir: Path | str, n_subjects: int, seed: int, settings: 
     Subjects run in ``jobs`` spawned processes; the files do not depend on ``jobs``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
     tasks = [(s, split, settings, str(out)) for s, split in subject_seeds(n_subjects, seed)]
     reference_table()
     say = progress or (lambda _: None)
@@ -365,7 +366,7 @@ def generate_dataset(out_dir: Path | str, n_subjects: int, seed: int, settings: 
             say(_progress(len(results), len(tasks), results[-1]))
     settings_dict = asdict(settings)
     manifest = {
-        "format": FORMAT, "generator": "operators.facets.dataset.generate_dataset", "git_revision": git_revision(),
+        "format": FORMAT, "generator": "operators.facets.dataset.generate_dataset", "git_revision": revision,
         "seed": seed, "settings": settings_dict, "reference_table": reference_table(),
         "subjects": [r["entry"] for r in results],
     }

@@ -3,9 +3,11 @@
 The seed regresses heat maps with torchvision's FCN-ResNet101 on a 3-channel input: the image, the
 bone probability map and the image gradient along depth.  Here the same input
 (:func:`input_channels`: the frame standardised, :func:`operators.facets.bone.bone_probability`,
-:func:`operators.facets.bone.depth_gradient`) goes into a small U-Net of our own (three
-poolings, skip connections, ``width`` channels at full resolution; 0.12 M parameters at width 16
-against FCN-ResNet101's 54 M, which would not train on one CPU core in an afternoon).
+:func:`operators.facets.bone.depth_gradient`) goes by default into a small U-Net of our own (three
+poolings, skip connections, ``width`` channels at full resolution; 0.21 M parameters at width 16).
+``arch="fcn_resnet101"`` trains the seed's network itself (torchvision's, one output class, no
+pretrained weights: none can be fetched here; 52 M parameters), so the two can be compared on the
+same frames and budget; its stride-8 logits are upsampled to the frame by torchvision.
 
 Target: a Gaussian (``sigma_px``) at the joint centre projected into the frame; the loss is the
 cross-entropy between the network's spatial softmax and the normalised Gaussian (a heat map as a
@@ -40,7 +42,7 @@ from operators.weights import load_state, metadata_path, read_metadata
 F64 = NDArray[np.float64]
 Progress = Callable[[str], None]
 TASK = "facet-heatmap"
-ARCH = "unet-small"
+ARCHS = ("unet-small", "fcn_resnet50", "fcn_resnet101")
 CHANNELS = ["image standardised per frame", "bone probability (operators.facets.bone)", "d image / d depth"]
 
 
@@ -174,10 +176,29 @@ def load_localisation_frames(root: Path | str, split: str, bone: BoneMapParams =
 # --------------------------------------------------------------------------- network
 
 
-def build_heatmap_network(width: int = 16) -> Any:
-    """A small U-Net: 3 channels in, one heat-map logit per pixel out (input size divisible by 8)."""
+def build_heatmap_network(width: int = 16, arch: str = "unet-small") -> Any:
+    """3 channels in, one heat-map logit per pixel out (input size divisible by 8): the small U-Net
+    (``width`` channels at full resolution), or torchvision's FCN (``fcn_resnet50`` / ``fcn_resnet101``)."""
     import torch
     from torch import nn
+
+    if arch not in ARCHS:
+        raise HeatmapModelError(f"unknown heat-map architecture {arch!r}; one of {', '.join(ARCHS)}")
+    if arch != "unet-small":
+        from operators.torchvision_compat import import_torchvision
+
+        fcn = getattr(import_torchvision().models.segmentation, arch)(weights=None, weights_backbone=None,
+                                                                      num_classes=1, aux_loss=False)
+
+        class FcnHeatmap(nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.fcn = fcn
+
+            def forward(self, x: torch.Tensor) -> torch.Tensor:
+                return self.fcn(x)["out"][:, 0]
+
+        return FcnHeatmap()
 
     def block(cin: int, cout: int) -> nn.Sequential:
         return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(),
@@ -262,7 +283,8 @@ def in_plane_errors_mm(pred_px: F64, data: LocalisationSet) -> F64:
 
 @dataclass(frozen=True)
 class HeatmapTrainConfig:
-    width: int = 16
+    arch: str = "unet-small"
+    width: int = 16  # the U-Net's; unused by the FCNs
     epochs: int = 12
     batch_size: int = 32
     lr: float = 1e-3  # the seed's initial rate
@@ -280,6 +302,8 @@ class HeatmapTrainConfig:
             raise FacetDatasetError("epochs, batch size, width >= 2, a positive learning rate and sigma are needed")
         if self.stride < 1:
             raise FacetDatasetError(f"stride must be at least 1, got {self.stride}")
+        if self.arch not in ARCHS:
+            raise FacetDatasetError(f"unknown heat-map architecture {self.arch!r}; one of {', '.join(ARCHS)}")
 
 
 def quick_heatmap_config(seed: int = 0) -> HeatmapTrainConfig:
@@ -311,7 +335,7 @@ def _augment(x: Any, t: Any, cfg: HeatmapTrainConfig, generator: Any) -> tuple[A
 
 def fit_heatmap(train: LocalisationSet, val: LocalisationSet, cfg: HeatmapTrainConfig,
                 progress: Progress | None = None) -> tuple[Any, list[dict[str, Any]], int]:
-    """Train a fresh U-Net; return it at its best validation epoch (mean in-plane mm), the history, that epoch."""
+    """Train a fresh network; return it at its best validation epoch (mean in-plane mm), the history, that epoch."""
     import torch
 
     from operators.levels.train import _Deterministic
@@ -319,7 +343,7 @@ def fit_heatmap(train: LocalisationSet, val: LocalisationSet, cfg: HeatmapTrainC
     say = progress or (lambda _: None)
     size = int(train.inputs.shape[-1])
     with _Deterministic(cfg.seed, cfg.threads):
-        model = build_heatmap_network(cfg.width)
+        model = build_heatmap_network(cfg.width, cfg.arch)
         optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         schedule = torch.optim.lr_scheduler.StepLR(optimiser, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
         x_all = torch.from_numpy(train.inputs)
@@ -383,20 +407,22 @@ def train_heatmap_and_save(root: Path, out: Path, cfg: HeatmapTrainConfig,
     from operators.levels.dataset import git_revision
     from operators.levels.train import cpu_model
 
+    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
     say = progress or (lambda _: None)
     start = time.perf_counter()
     manifest = load_manifest(root)
     bone = BoneMapParams()
     train = load_localisation_frames(root, "train", bone, cfg.stride)
     val = load_localisation_frames(root, "val", bone, cfg.stride)
-    say(f"U-Net width {cfg.width}: {len(train.target_px)} training facet frames of "
+    name = f"U-Net width {cfg.width}" if cfg.arch == "unet-small" else cfg.arch
+    say(f"{name}: {len(train.target_px)} training facet frames of "
         f"{len(set(train.subjects.tolist()))} subjects, {len(val.target_px)} validation; inputs in "
         f"{time.perf_counter() - start:.0f} s; {cfg.threads} threads, {cpu_model()}")
     model, history, best_epoch = fit_heatmap(train, val, cfg, say)
     best = history[best_epoch - 1]
     mean_x, mean_z = mean_offset_px(train)
     meta = {
-        "task": TASK, "arch": ARCH, "width": cfg.width, "input_size": int(train.inputs.shape[-1]),
+        "task": TASK, "arch": cfg.arch, "width": cfg.width, "input_size": int(train.inputs.shape[-1]),
         "channels": CHANNELS, "bone_map": asdict(bone), "train_config": asdict(cfg), "seed": cfg.seed,
         "n_parameters": int(sum(p.numel() for p in model.parameters())),
         "train_mean_joint_probe_m": {"x": mean_x, "z": mean_z},
@@ -407,7 +433,7 @@ def train_heatmap_and_save(root: Path, out: Path, cfg: HeatmapTrainConfig,
                  "train_frames": len(train.target_px), "val_frames": len(val.target_px)},
         "best_epoch": best_epoch,
         "metrics": {k: best[k] for k in ("val_mean_mm", "val_median_mm", "val_within_5mm")},
-        "history": history, "git_revision": git_revision(), "cpu": cpu_model(), "torch": torch.__version__,
+        "history": history, "git_revision": revision, "cpu": cpu_model(), "torch": torch.__version__,
         "wall_s": round(time.perf_counter() - start, 1),
     }
     return save_weights(model, out, meta)
@@ -421,11 +447,12 @@ def load_heatmap_model(path: Path | str) -> tuple[Any, dict[str, Any]]:
     if meta.get("task") != TASK:
         raise HeatmapModelError(f"{metadata_path(path)}: task {meta.get('task')!r}, expected {TASK!r} (a facet "
                                 "heat-map network; a frame classifier is task 'facet-frame')")
-    model = build_heatmap_network(int(meta["width"]))
+    arch = str(meta.get("arch", "unet-small"))
+    model = build_heatmap_network(int(meta["width"]), arch)
     try:
         model.load_state_dict(load_state(path, HeatmapModelError))
     except (RuntimeError, KeyError) as exc:
-        raise HeatmapModelError(f"{path}: does not fit {ARCH} width {meta['width']}: "
+        raise HeatmapModelError(f"{path}: does not fit {arch} width {meta['width']}: "
                                 f"{str(exc).splitlines()[0]}") from exc
     model.eval()
     return model, meta

@@ -177,6 +177,7 @@ def fit(train: FrameSet, val: FrameSet, cfg: FacetTrainConfig, size: int,
 
 def train_and_save(root: Path, out: Path, cfg: FacetTrainConfig, progress: Progress | None = None) -> dict[str, Any]:
     """Train on ``root``'s train split, select on its val split, write ``out`` (.pt) and ``out.json``."""
+    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
     import torch
 
     say = progress or (lambda _: None)
@@ -202,7 +203,7 @@ def train_and_save(root: Path, out: Path, cfg: FacetTrainConfig, progress: Progr
         "best_epoch": best_epoch,
         "metrics": {"val_accuracy": best["val_accuracy"], "val_confusion": best["val_confusion"],
                     "val_majority": float(max(val.labels.mean(), 1 - val.labels.mean()))},
-        "history": history, "git_revision": git_revision(), "cpu": cpu_model(), "torch": torch.__version__,
+        "history": history, "git_revision": revision, "cpu": cpu_model(), "torch": torch.__version__,
         "wall_s": round(time.perf_counter() - start, 1),
     }
     return save_weights(model, out, meta)

@@ -493,6 +493,7 @@ def generate_cohort(out_dir: Path | str, plan: CohortPlan, *, jobs: int = 1, res
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
     tasks = [(t, str(out), resume) for t in plan.tasks()]
     results: list[dict[str, Any]] = []
     say = progress or (lambda _: None)
@@ -511,7 +512,7 @@ def generate_cohort(out_dir: Path | str, plan: CohortPlan, *, jobs: int = 1, res
     manifest = {
         "format": f"sonoflow-spine-{FORMAT_VERSION}",
         "generator": "operators.levels.dataset.generate_cohort",
-        "git_revision": git_revision(),
+        "git_revision": revision,
         "settings": asdict(plan.settings),
         "train_sweeps": [asdict(s) for s in plan.train_sweeps],
         "test_sweeps": [asdict(s) for s in plan.test_sweeps],

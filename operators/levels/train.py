@@ -276,6 +276,7 @@ def evaluate_with_baseline(root: Path, model: Any, size: int, train_seeds: Seque
 def train_and_save(root: Path, out: Path, cfg: TrainConfig, progress: Progress | None = None) -> str:
     """Train on the cohort's training split, keep the best validation epoch, score the test split
     beside the baseline, write ``out`` (.pt) and ``out.json``; return a short report."""
+    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
     say = progress or (lambda _: None)
     start = time.perf_counter()
     manifest = load_manifest(root)
@@ -300,7 +301,7 @@ def train_and_save(root: Path, out: Path, cfg: TrainConfig, progress: Progress |
                  "train_frames": int(len(train.labels) if cfg.max_frames is None else min(cfg.max_frames,
                                                                                             len(train.labels)))},
         "epochs": cfg.epochs, "best_epoch": best_epoch, "history": history, "test": test,
-        "git_revision": git_revision(), "cpu": cpu_model(), "torch": torch.__version__,
+        "git_revision": revision, "cpu": cpu_model(), "torch": torch.__version__,
         "wall_s": round(time.perf_counter() - start, 1),
     }
     saved = save_weights(model, out, meta, store=cfg.store)
@@ -343,6 +344,7 @@ def cross_validate(root: Path, cfg: TrainConfig, *, folds: int = 5, out: Path | 
                    progress: Progress | None = None) -> str:
     """K-fold cross-validation over the training subjects (folds by subject): accuracy per fold, the
     summed confusion matrix and the shadow-box rule per fold; written to ``out`` as JSON when given."""
+    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
     say = progress or (lambda _: None)
     seeds = sorted(_train_seeds(root))
     if folds < 2 or folds > len(seeds):
@@ -371,7 +373,7 @@ def cross_validate(root: Path, cfg: TrainConfig, *, folds: int = 5, out: Path | 
     base = np.array([r["baseline_accuracy"] for r in rows])
     report = {"arch": cfg.arch, "folds": rows, "accuracy_mean": float(accs.mean()), "accuracy_std": float(accs.std()),
               "baseline_mean": float(base.mean()), "confusion": total.tolist(), "train_config": asdict(cfg),
-              "data": {"path": str(root), "manifest_sha256": manifest_sha256(root)}, "git_revision": git_revision(),
+              "data": {"path": str(root), "manifest_sha256": manifest_sha256(root)}, "git_revision": revision,
               "cpu": cpu_model(), "wall_s": round(time.perf_counter() - start, 1)}
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)

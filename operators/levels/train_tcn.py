@@ -133,6 +133,7 @@ def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, mo
     ``crop_mm``: cut each end of a training sweep by up to this much, at random (``tcn.train_tcn``).
 
     Returns the metadata written, by mode."""
+    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
     import torch
 
     from operators.levels.classifier import file_sha256, load_classifier
@@ -186,7 +187,7 @@ def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, mo
                             "validation_accuracy": metrics.validation_accuracy[-1]
                             if metrics.validation_accuracy else None,
                             "loss": metrics.loss, "validation_accuracy_per_epoch": metrics.validation_accuracy},
-                "git_revision": git_revision(), "cpu": cpu_model(), "torch": torch.__version__,
+                "git_revision": revision, "cpu": cpu_model(), "torch": torch.__version__,
                 "threads": threads, "wall_s": round(time.perf_counter() - mode_start, 1),
             }
             path = out_dir / f"tcn-{mode}.pt"

@@ -92,6 +92,36 @@ def test_network_gives_one_logit_per_pixel() -> None:
     assert net(torch.zeros(2, 3, 64, 64)).shape == (2, 64, 64)
     with pytest.raises(HeatmapModelError, match="width"):
         build_heatmap_network(1)
+    with pytest.raises(HeatmapModelError, match="unknown heat-map architecture 'fcn'"):
+        build_heatmap_network(8, "fcn")
+
+
+def test_the_seeds_fcn_gives_one_logit_per_pixel_and_loads_by_its_arch(tmp_path: Path) -> None:
+    """torchvision's FCN (the 50-layer one: the same head as the seed's 101, a quarter of the build time)."""
+    import torch
+
+    from operators.facets.heatmap import TASK, load_heatmap_model
+    from operators.levels.classifier import save_weights
+
+    net = build_heatmap_network(16, "fcn_resnet50").eval()
+    x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        out = net(x)
+    assert out.shape == (1, 64, 64) and torch.isfinite(out).all()
+    path = tmp_path / "fcn.pt"
+    save_weights(net, path, {"task": TASK, "arch": "fcn_resnet50", "width": 16, "input_size": 64})
+    model, meta = load_heatmap_model(path)
+    assert meta["arch"] == "fcn_resnet50"
+    with torch.no_grad():
+        assert torch.equal(model(x), out)  # the same weights came back into the same network
+    meta_path = path.with_suffix(".json")
+    meta_path.write_text(json.dumps({**json.loads(meta_path.read_text()), "arch": "unet-small"}))
+    with pytest.raises(HeatmapModelError, match="does not fit unet-small"):
+        load_heatmap_model(path)
+    from operators.facets.dataset import FacetDatasetError
+
+    with pytest.raises(FacetDatasetError, match="unknown heat-map architecture"):
+        HeatmapTrainConfig(arch="resnet18")
 
 
 def test_loader_checks_task_hash_and_width(tmp_path: Path) -> None:
