@@ -39,8 +39,8 @@ def cmd_train_facets(args: argparse.Namespace) -> int:
 
     try:
         cfg = quick_config(args.seed) if args.quick else FacetTrainConfig(seed=args.seed)
-        overrides = {k: v for k, v in (("arch", args.arch), ("epochs", args.epochs), ("threads", args.threads))
-                     if v is not None}
+        overrides = {k: v for k, v in (("arch", args.arch), ("epochs", args.epochs), ("threads", args.threads),
+                                       ("store", args.store)) if v is not None}
         cfg = replace(cfg, **overrides)
         meta = train_and_save(Path(args.data), Path(args.out), cfg, progress=lambda line: print(line, flush=True))
     except FacetDatasetError as exc:
@@ -179,6 +179,8 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
                    help="frame: resnet18 (default) or small (quick's); heatmap: unet-small (default) or torchvision's "
                         "fcn_resnet50 / fcn_resnet101 (the seed's, from scratch)")
     t.add_argument("--epochs", type=int, default=None, help="default 30 (quick: 6); heatmap 12")
+    t.add_argument("--store", choices=["float32", "float16", "int8"], default=None,
+                   help="frame: how the weights file keeps floats (default float32; int8: ResNet18 in 11 MB)")
     t.add_argument("--width", type=int, default=None, help="heatmap: U-Net channels at full resolution (default 16)")
     t.add_argument("--stride", type=int, default=None,
                    help="heatmap: train on every STRIDE-th facet frame (default 1)")

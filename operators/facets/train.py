@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from operators.facets.dataset import FacetDatasetError, load_frames, load_manifest, manifest_sha256
-from operators.levels.classifier import predict, save_weights
+from operators.levels.classifier import STORES, predict, restored_state, save_weights
 from operators.levels.dataset import FrameSet, git_revision
 from operators.levels.train import _Deterministic, cpu_model, scores
 from operators.weights import load_state, metadata_path, read_metadata
@@ -55,10 +55,15 @@ class FacetTrainConfig:
     depth_shift_frac: float = 0.2
     """Shift each training frame up or down by up to this fraction of its rows (zero fill): subjects'
     joints lie 25-45 mm deep, and a few training subjects do not span that."""
+    store: str = "float32"
+    """How the weights file keeps floats (:data:`operators.levels.classifier.STORES`): int8 puts
+    ResNet18 in 11 MB, dequantised at load."""
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
             raise FacetDatasetError(f"unknown architecture {self.arch!r}; one of {', '.join(ARCHS)}")
+        if self.store not in STORES:
+            raise FacetDatasetError(f"unknown weights storage {self.store!r}; one of {', '.join(STORES)}")
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0 or self.lr_step_epochs < 1:
             raise FacetDatasetError("epochs, batch size and lr step must be at least 1 and the learning rate positive")
 
@@ -206,7 +211,7 @@ def train_and_save(root: Path, out: Path, cfg: FacetTrainConfig, progress: Progr
         "history": history, "git_revision": revision, "cpu": cpu_model(), "torch": torch.__version__,
         "wall_s": round(time.perf_counter() - start, 1),
     }
-    return save_weights(model, out, meta)
+    return save_weights(model, out, meta, store=cfg.store)
 
 
 def load_facet_model(path: Path | str) -> tuple[Any, dict[str, Any]]:
@@ -219,7 +224,7 @@ def load_facet_model(path: Path | str) -> tuple[Any, dict[str, Any]]:
                               "classifier)")
     model = build_facet_network(str(meta["arch"]), int(meta["input_size"]))
     try:
-        model.load_state_dict(load_state(path, FacetModelError))
+        model.load_state_dict(restored_state(load_state(path, FacetModelError)))
     except (RuntimeError, KeyError) as exc:
         raise FacetModelError(f"{path}: does not fit {meta['arch']}: {str(exc).splitlines()[0]}") from exc
     model.eval()

@@ -148,7 +148,7 @@ def _stored(key: str, tensor: Any, store: str) -> dict[str, Any]:
     return {key + "::int8": q, key + "::scale": scale.float()}
 
 
-def _restored(state: dict[str, Any]) -> dict[str, Any]:
+def restored_state(state: dict[str, Any]) -> dict[str, Any]:
     """The float32 state_dict of a stored one (int8 entries dequantised)."""
     out = {}
     for key, value in state.items():
@@ -196,7 +196,7 @@ def load_classifier(path: Path | str) -> tuple[Any, dict[str, Any]]:
     model = build_network(str(meta["arch"]))
     state = load_state(path, ClassifierError)
     try:
-        model.load_state_dict(_restored(state))
+        model.load_state_dict(restored_state(state))
     except (RuntimeError, AttributeError, KeyError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ClassifierError(f"{path}: does not fit {meta['arch']}: {first}") from exc

@@ -75,3 +75,20 @@ def test_load_checks_task_hash_and_architecture(tmp_path: Path) -> None:
     (tmp_path / "bare.pt").write_bytes(path.read_bytes())
     with pytest.raises(FacetModelError, match="no metadata"):
         load_facet_model(tmp_path / "bare.pt")
+
+
+def test_int8_storage_loads_dequantised_within_a_step_of_each_weight(tmp_path: Path) -> None:
+    net = build_facet_network("small", 64)
+    path = tmp_path / "w8.pt"
+    meta = save_weights(net, path, {"task": "facet-frame", "arch": "small", "input_size": 64}, store="int8")
+    assert meta["dtype"] == "int8"
+    model, _ = load_facet_model(path)
+    for (key, mine), theirs in zip(model.state_dict().items(), net.state_dict().values(), strict=True):
+        if theirs.is_floating_point() and theirs.dim() >= 2:  # quantised per output channel
+            step = theirs.reshape(len(theirs), -1).abs().amax(dim=1) / 127
+            assert ((mine - theirs).reshape(len(theirs), -1).abs() <= step[:, None] / 2 + 1e-7).all(), key
+            assert not mine.equal(theirs), key
+        else:
+            assert mine.equal(theirs), key
+    with pytest.raises(FacetDatasetError, match="unknown weights storage 'int4'"):
+        FacetTrainConfig(store="int4")
