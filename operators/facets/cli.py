@@ -193,7 +193,8 @@ def register(sub: argparse._SubParsersAction, groups: dict[str, argparse._SubPar
     e.add_argument("--weights", required=True, help="WEIGHTS.pt from `sonoflow train facets`")
     e.add_argument("--heatmap-weights", default=None,
                    help="WEIGHTS.pt from `sonoflow train facets --task heatmap`: adds the joint localisation rows")
-    e.add_argument("--split", default="test", choices=["test", "val", "train"])
+    e.add_argument("--split", default="test", choices=["test", "val", "train", "all"],
+                   help="the subjects to score (default test; all: a cohort of another seed, held out whole)")
     e.add_argument("--out", default="results/facets", help="directory for facets.md and facets.csv")
     e.add_argument("--threads", type=int, default=1)
     e.set_defaults(func=cmd_evaluate_facets)

@@ -446,7 +446,8 @@ def manifest_sha256(root: Path | str) -> str:
 
 
 def split_entries(root: Path | str, split: str) -> list[dict[str, Any]]:
-    entries = [e for e in load_manifest(root)["subjects"] if e["split"] == split]
+    """The manifest's subjects of ``split`` (``all``: every subject, for a cohort held out whole)."""
+    entries = [e for e in load_manifest(root)["subjects"] if split in ("all", e["split"])]
     if not entries:
         raise FacetDatasetError(f"{root}: no {split!r} subjects in the manifest")
     return entries

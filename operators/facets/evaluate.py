@@ -247,7 +247,11 @@ def evaluate(root: Path, weights: Path, *, split: str = "test", progress: Callab
     results: list[JointResult] = []
     located: list[LocalisationResult] = []
     labels, probs = [], []
-    for entry in split_entries(root, split):
+    entries = split_entries(root, split)
+    trained = {int(s) for m in (meta, heat[1] if heat else {}) for key in ("train_subjects", "val_subjects")
+               for s in m.get("data", {}).get(key, [])}
+    seen = sorted(trained & {int(e["seed"]) for e in entries})
+    for entry in entries:
         subject = load_subject(Path(root) / entry["file"])
         bmi = float(entry["bmi"])
         for sweep in subject.sweeps.values():
@@ -265,6 +269,7 @@ def evaluate(root: Path, weights: Path, *, split: str = "test", progress: Callab
     frame_scores["auc"] = roc_auc(np.concatenate(labels), np.concatenate(probs))
     return {"results": results, "frames": frame_scores, "weights": str(weights), "arch": meta["arch"],
             "data": str(root), "split": split, "cpu": cpu_model(), "wall_s": time.perf_counter() - start,
+            "seen_subjects": seen,
             "localisation": located, "heatmap_weights": str(heatmap_weights) if heatmap_weights else None}
 
 
@@ -282,7 +287,12 @@ def markdown(report: dict[str, Any], command: str = "") -> str:
     lines += [f"Weights {report['weights']} ({report['arch']}), data {report['data']}; {report['cpu']}; "
               f"{report['wall_s']:.0f} s.", "",
               f"Frames: accuracy {f['accuracy']:.3f} on {f['frames']} frames (majority class {f['majority']:.3f}), "
-              f"ROC AUC {_fmt(f['auc'], 3)} (chance 0.5); confusion [[TN, FP], [FN, TP]] {f['confusion']}.", "",
+              f"ROC AUC {_fmt(f['auc'], 3)} (chance 0.5); confusion [[TN, FP], [FN, TP]] {f['confusion']}.", ""]
+    if report.get("seen_subjects"):
+        lines += [f"**Not held out**: {len(report['seen_subjects'])} of these subjects trained or selected the "
+                  f"weights ({', '.join(map(str, report['seen_subjects'][:6]))}"
+                  f"{', ...' if len(report['seen_subjects']) > 6 else ''}).", ""]
+    lines += [
               "| method | BMI group | joints | within 5 mm | no plane | mean (mm) | within: mean +- sd (mm) | "
               "rest: mean (mm) |", "|---|---|---|---|---|---|---|---|"]
     for method in METHODS:

@@ -76,6 +76,19 @@ def test_report_has_every_method_per_joint(trained: tuple[Path, Path, Path]) -> 
         assert (r["error_mm"] == "-") == bool(r["reason"])
 
 
+def test_every_subject_split_says_which_subjects_trained_the_weights(trained: tuple[Path, Path, Path]) -> None:
+    from operators.facets.evaluate import evaluate, markdown
+
+    data, weights, _ = trained
+    test = evaluate(data, weights)
+    assert test["seen_subjects"] == [] and "Not held out" not in markdown(test)
+    every = evaluate(data, weights, split="all")
+    meta = json.loads(weights.with_suffix(".json").read_text())
+    assert every["seen_subjects"] == sorted(meta["data"]["train_subjects"] + meta["data"]["val_subjects"])
+    assert len({r.subject for r in every["results"]}) == 8
+    assert f"**Not held out**: {len(every['seen_subjects'])} of these subjects" in markdown(every)
+
+
 def test_foreign_weights_and_data_are_refused(trained: tuple[Path, Path, Path], tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     data, weights, _ = trained
