@@ -47,6 +47,24 @@ def test_classifier_beats_chance_on_held_out_frames(trained: tuple[Path, Path, P
     assert p[test.labels == 1].mean() > p[test.labels == 0].mean()
 
 
+def test_the_shipped_resnet18_is_the_seeds_network_and_finds_facet_frames(trained: tuple[Path, Path, Path]) -> None:
+    """operators/facets/weights/facets-resnet18.pt (int8 storage) on subjects it never saw."""
+    from operators.facets.dataset import load_frames
+    from operators.facets.evaluate import roc_auc
+    from operators.facets.train import load_facet_model
+    from operators.levels.classifier import predict
+
+    data, _, _ = trained
+    model, meta = load_facet_model(Path("operators/facets/weights/facets-resnet18.pt"))
+    cfg = meta["train_config"]
+    assert (meta["arch"], meta["dtype"], cfg["epochs"], cfg["lr"], cfg["lr_step_epochs"], cfg["lr_gamma"]) == (
+        "resnet18", "int8", 30, 5e-4, 5, 0.1)
+    test = load_frames(data, "test")
+    assert not set(test.subjects.tolist()) & set(meta["data"]["train_subjects"] + meta["data"]["val_subjects"])
+    p = predict(model, test.frames, size=int(meta["input_size"]))
+    assert roc_auc(test.labels, p) > 0.85
+
+
 def test_weights_metadata_names_seed_data_and_metrics(trained: tuple[Path, Path, Path]) -> None:
     from operators.facets.dataset import manifest_sha256
 
