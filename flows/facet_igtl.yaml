@@ -16,7 +16,7 @@ seed: 3
 operators:
   - id: planner
     use: simrig.ops.sweep_planner:SweepPlanner
-    config: {orientation: paramedian_sagittal, lateral_offset_mm: 21, start_offset_mm: 0, length_mm: 20,
+    config: {orientation: paramedian_sagittal, lateral_offset_mm: 21, start_offset_mm: 12, length_mm: 20,
              speed_mm_s: 5, force_n: 2}   # Dataset III: 2 N, 5 mm/s
     inputs:
       tick: timer/hz/100

@@ -4,6 +4,7 @@ drawn offset (within 15 mm of the S1 tubercle, as a hand placing the probe would
 
 from __future__ import annotations
 
+import math
 from typing import Any, Literal
 
 import numpy as np
@@ -11,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from simrig.controller import Pose, matrix_to_quat, quat_to_matrix
 from simrig.ops.common import SubjectConfig, pose_msg
+from simrig.safety import SafetyConfig
 from simrig.sweep import SweepConfig, default_force_n, planned_span_m, sweep_setpoint
 from simrig.tissue_contact import TRANSVERSE_QUAT_XYZW
 from sonoflow.messages import ProbeCommand, Tick, stamp_ns_of
@@ -20,6 +22,11 @@ SAGITTAL_ROTATION = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]
 """patient_from_probe for a paramedian-sagittal view on level skin: array along the spine, beam into
 the back. The sweep pitches it onto the skin chord under the array (SweepConfig.skin_chord_m)."""
 ARRAY_LENGTH_M = 0.038  # the L8-3's aperture
+SAGITTAL_SETTLE_S = 0.5 + (math.pi / 2) / SafetyConfig.max_angular_speed_rad_s
+"""The rig rests transverse and its safety layer turns the probe at most 0.5 rad/s: a sagittal sweep
+holds its start until the quarter turn (3.1 s) is done and 0.5 s more, or its first frames are taken
+with the array still turning (measured before: 90 degrees off at the start, 25 degrees off 13 mm
+into the sweep)."""
 
 
 class SweepPlanner(Operator):
@@ -36,6 +43,9 @@ class SweepPlanner(Operator):
                                               "drawn offset (within 15 mm) when the length follows the subject, else 0")
         force_n: float | None = Field(default=None, gt=0, description="None: 10 N below BMI 23, 15 N above")
         hold_s: float = Field(0.5, ge=0, description="keep commanding the end pose this long")
+        settle_s: float | None = Field(
+            None, ge=0, le=30, description="hold the start pose this long after the force ramp before moving; "
+                                           "None: 0.5 s transverse, SAGITTAL_SETTLE_S sagittal")
         orientation: Literal["transverse", "paramedian_sagittal"] = "transverse"
         lateral_offset_mm: float = Field(15.0, ge=0, le=40, description="paramedian: off the midline")
         follow_skin: bool | None = Field(
@@ -58,6 +68,7 @@ class SweepPlanner(Operator):
             start_patient_xy_m=(cfg.lateral_offset_mm / 1000 if sagittal else 0.0, start_m),
             quat_patient_xyzw=tuple(matrix_to_quat(SAGITTAL_ROTATION)) if sagittal else TRANSVERSE_QUAT_XYZW,
             skin_chord_m=ARRAY_LENGTH_M if (sagittal if cfg.follow_skin is None else cfg.follow_skin) else None,
+            settle_s=cfg.settle_s if cfg.settle_s is not None else (SAGITTAL_SETTLE_S if sagittal else 0.5),
         )
         self._done_ns: int | None = None
         self._t0_ns: int | None = None

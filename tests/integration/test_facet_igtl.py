@@ -21,8 +21,10 @@ from tests.integration.test_igtl_out_flow import connect_retrying, quat_matrix_m
 
 pytestmark = pytest.mark.slow
 FLOW = "flows/facet_igtl.yaml"
-# 10 mm of the sweep over the seed-3 L5-S1 right joint (y 14.7 mm from the S1 tubercle): 2 s at 5 mm/s.
-SHORT = ("--set", "planner.length_mm=10", "--set", "planner.start_offset_mm=8", "--rate", "max")
+# 12 mm of the sweep over the seed-3 L5-S1 right joint: 2.4 s at 5 mm/s. The joint lies 14.7 mm from the S1
+# tubercle and 35 mm deep; the beam, normal to the lordotic skin, has it under its centre with the probe
+# at 18-25 mm.
+SHORT = ("--set", "planner.length_mm=12", "--set", "planner.start_offset_mm=15", "--rate", "max")
 
 
 class Reader(threading.Thread):
@@ -119,3 +121,28 @@ def test_the_facet_target_arrives_and_marks_the_joint_in_its_image(streamed: tup
         assert np.mean(on_ring) > 0.9
     # The localiser on this sweep's facet frames (the flow's classifier picks them): most within 3 mm of the joint
     assert float(np.median(errors)) < 3.0, errors
+
+
+def test_the_sweep_moves_only_once_the_probe_has_turned_sagittal(streamed: tuple) -> None:
+    """The rig rests transverse and turns at most 0.5 rad/s: the planner holds the start until the
+    quarter turn is done, so every frame taken while the probe moves along the spine is sagittal."""
+    from scipy.spatial.transform import Rotation
+
+    rec, _, _ = streamed
+
+    def rotation(q: Any) -> Rotation:
+        return Rotation.from_quat([q.x, q.y, q.z, q.w])
+
+    commands = recorded(rec, "facet/planner/command")
+    start_y = commands[0].target.position.y
+    moving = min(stamp_ns_of(c) for c in commands if c.target.position.y > start_y + 1e-4)
+    angles, stamps = [], []
+    for pose in recorded(rec, "facet/enhancer/frame_pose"):  # against the newest command at the frame
+        stamp_ns = stamp_ns_of(pose)
+        command = max((c for c in commands if stamp_ns_of(c) <= stamp_ns), key=stamp_ns_of)
+        angles.append(math.degrees((rotation(pose.pose.orientation) * rotation(command.target.orientation).inv())
+                                   .magnitude()))
+        stamps.append(stamp_ns)
+    during = [a for a, s in zip(angles, stamps, strict=True) if s >= moving]
+    assert len(during) >= 20 and max(during) < 1.0, max(during)
+    assert max(angles) > 45  # the frames before the move saw the turn: the check can fail
