@@ -348,7 +348,7 @@ def generate_dataset(out_dir: Path | str, n_subjects: int, seed: int, settings: 
     Subjects run in ``jobs`` spawned processes; the files do not depend on ``jobs``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
+    revision = git_revision()
     tasks = [(s, split, settings, str(out)) for s, split in subject_seeds(n_subjects, seed)]
     reference_table()
     say = progress or (lambda _: None)

@@ -292,8 +292,7 @@ def markdown(report: dict[str, Any], command: str = "") -> str:
         lines += [f"**Not held out**: {len(report['seen_subjects'])} of these subjects trained or selected the "
                   f"weights ({', '.join(map(str, report['seen_subjects'][:6]))}"
                   f"{', ...' if len(report['seen_subjects']) > 6 else ''}).", ""]
-    lines += [
-              "| method | BMI group | joints | within 5 mm | no plane | mean (mm) | within: mean +- sd (mm) | "
+    lines += ["| method | BMI group | joints | within 5 mm | no plane | mean (mm) | within: mean +- sd (mm) | "
               "rest: mean (mm) |", "|---|---|---|---|---|---|---|---|"]
     for method in METHODS:
         for group in ["all", *groups]:

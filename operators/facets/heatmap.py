@@ -407,7 +407,7 @@ def train_heatmap_and_save(root: Path, out: Path, cfg: HeatmapTrainConfig,
     from operators.levels.dataset import git_revision
     from operators.levels.train import cpu_model
 
-    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
+    revision = git_revision()
     say = progress or (lambda _: None)
     start = time.perf_counter()
     manifest = load_manifest(root)

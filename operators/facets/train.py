@@ -182,7 +182,7 @@ def fit(train: FrameSet, val: FrameSet, cfg: FacetTrainConfig, size: int,
 
 def train_and_save(root: Path, out: Path, cfg: FacetTrainConfig, progress: Progress | None = None) -> dict[str, Any]:
     """Train on ``root``'s train split, select on its val split, write ``out`` (.pt) and ``out.json``."""
-    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
+    revision = git_revision()
     import torch
 
     say = progress or (lambda _: None)

@@ -474,7 +474,8 @@ def _run_subject(args: tuple[tuple[int, str, tuple[SweepSpec, ...], GeneratorSet
 
 
 def git_revision(repo: Path | None = None) -> str:
-    """``git describe --always --dirty`` of the repository (``unknown`` outside one)."""
+    """``git describe --always --dirty`` of the repository (``unknown`` outside one).  Callers read it
+    when a run starts: read at the end, a tree edited during a long run marked its output dirty."""
     root = repo or Path(__file__).resolve().parents[2]
     try:
         out = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=40"],
@@ -493,7 +494,7 @@ def generate_cohort(out_dir: Path | str, plan: CohortPlan, *, jobs: int = 1, res
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
+    revision = git_revision()
     tasks = [(t, str(out), resume) for t in plan.tasks()]
     results: list[dict[str, Any]] = []
     say = progress or (lambda _: None)

@@ -276,7 +276,7 @@ def evaluate_with_baseline(root: Path, model: Any, size: int, train_seeds: Seque
 def train_and_save(root: Path, out: Path, cfg: TrainConfig, progress: Progress | None = None) -> str:
     """Train on the cohort's training split, keep the best validation epoch, score the test split
     beside the baseline, write ``out`` (.pt) and ``out.json``; return a short report."""
-    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
+    revision = git_revision()
     say = progress or (lambda _: None)
     start = time.perf_counter()
     manifest = load_manifest(root)
@@ -344,7 +344,7 @@ def cross_validate(root: Path, cfg: TrainConfig, *, folds: int = 5, out: Path | 
                    progress: Progress | None = None) -> str:
     """K-fold cross-validation over the training subjects (folds by subject): accuracy per fold, the
     summed confusion matrix and the shadow-box rule per fold; written to ``out`` as JSON when given."""
-    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
+    revision = git_revision()
     say = progress or (lambda _: None)
     seeds = sorted(_train_seeds(root))
     if folds < 2 or folds > len(seeds):

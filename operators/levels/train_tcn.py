@@ -133,7 +133,7 @@ def train_from_cohort(root: Path, classifier_weights: Path, out_dir: Path, *, mo
     ``crop_mm``: cut each end of a training sweep by up to this much, at random (``tcn.train_tcn``).
 
     Returns the metadata written, by mode."""
-    revision = git_revision()  # the code that runs, not what the tree holds when the run ends
+    revision = git_revision()
     import torch
 
     from operators.levels.classifier import file_sha256, load_classifier

@@ -97,7 +97,7 @@ def test_network_gives_one_logit_per_pixel() -> None:
 
 
 def test_the_seeds_fcn_gives_one_logit_per_pixel_and_loads_by_its_arch(tmp_path: Path) -> None:
-    """torchvision's FCN (the 50-layer one: the same head as the seed's 101, a quarter of the build time)."""
+    """torchvision's FCN (the 50-layer one: the seed's 101 has the same head and takes longer to build)."""
     import torch
 
     from operators.facets.heatmap import TASK, load_heatmap_model
