@@ -22,9 +22,9 @@ SAGITTAL_ROTATION = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]
 """patient_from_probe for a paramedian-sagittal view on level skin: array along the spine, beam into
 the back. The sweep pitches it onto the skin chord under the array (SweepConfig.skin_chord_m)."""
 ARRAY_LENGTH_M = 0.038  # the L8-3's aperture
-SAGITTAL_SETTLE_S = 0.5 + (math.pi / 2) / SafetyConfig.max_angular_speed_rad_s
+SAGITTAL_SETTLE_S = SweepConfig.settle_s + (math.pi / 2) / SafetyConfig.max_angular_speed_rad_s
 """The rig rests transverse and its safety layer turns the probe at most 0.5 rad/s: a sagittal sweep
-holds its start until the quarter turn (3.1 s) is done and 0.5 s more, or its first frames are taken
+holds its start until the quarter turn (3.1 s) is done and the usual settle (0.5 s) more, or its first frames are taken
 with the array still turning (measured before: 90 degrees off at the start, 25 degrees off 13 mm
 into the sweep)."""
 
@@ -45,7 +45,7 @@ class SweepPlanner(Operator):
         hold_s: float = Field(0.5, ge=0, description="keep commanding the end pose this long")
         settle_s: float | None = Field(
             None, ge=0, le=30, description="hold the start pose this long after the force ramp before moving; "
-                                           "None: 0.5 s transverse, SAGITTAL_SETTLE_S sagittal")
+                                           "None: SweepConfig's 0.5 s transverse, SAGITTAL_SETTLE_S sagittal")
         orientation: Literal["transverse", "paramedian_sagittal"] = "transverse"
         lateral_offset_mm: float = Field(15.0, ge=0, le=40, description="paramedian: off the midline")
         follow_skin: bool | None = Field(
@@ -60,6 +60,7 @@ class SweepPlanner(Operator):
         self.patient = cfg.subject.build(ctx.seed)
         force_n = cfg.force_n if cfg.force_n is not None else default_force_n(self.patient.params.bmi)
         sagittal = cfg.orientation == "paramedian_sagittal"
+        default_settle_s = SAGITTAL_SETTLE_S if sagittal else SweepConfig.settle_s
         start_m, length_m = planned_span_m(self.patient, cfg.start_offset_mm, cfg.length_mm)
         self.sweep = SweepConfig(
             speed_mps=cfg.speed_mm_s / 1000,
@@ -68,7 +69,7 @@ class SweepPlanner(Operator):
             start_patient_xy_m=(cfg.lateral_offset_mm / 1000 if sagittal else 0.0, start_m),
             quat_patient_xyzw=tuple(matrix_to_quat(SAGITTAL_ROTATION)) if sagittal else TRANSVERSE_QUAT_XYZW,
             skin_chord_m=ARRAY_LENGTH_M if (sagittal if cfg.follow_skin is None else cfg.follow_skin) else None,
-            settle_s=cfg.settle_s if cfg.settle_s is not None else (SAGITTAL_SETTLE_S if sagittal else 0.5),
+            settle_s=cfg.settle_s if cfg.settle_s is not None else default_settle_s,
         )
         self._done_ns: int | None = None
         self._t0_ns: int | None = None
